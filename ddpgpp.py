@@ -58,7 +58,7 @@ class Args:
     actor_min_q: bool = flag(True, "actor maximises min(Q1, Q2); off: Q1 alone, as TD3")
     propensity: bool = flag(False, "weight the actor's objective by the propensity beta~ (Algorithm 1, step 4)")
     propensity_l2: float = flag(0.005, "L2 penalty c of the propensity classifier (mean loss + c |w|^2)")
-    propensity_steps: int = flag(6, "Newton steps of the propensity classifier on each minibatch")
+    propensity_steps: int = flag(4, "Newton steps of the propensity classifier on each minibatch")
     eval_every: int = flag(5000, "steps between deterministic evaluations")
     eval_episodes: int = flag(10, "episodes of each evaluation, episode i seeded seed + 100 + i")
     log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines")
@@ -180,9 +180,11 @@ class Critic(nn.Module):
 
     def forward(self, obs, action, first=None):
         """Q_1..Q_n(x, u); first=k evaluates only Q_1..Q_k."""
-        h = torch.cat([obs, action], -1).expand(first or len(self.biases[0]), -1, -1)
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b[:first], h, w[:first])
+        weights, biases = (self.weights, self.biases) if first is None else \
+            ([w[:first] for w in self.weights], [b[:first] for b in self.biases])
+        h = torch.cat([obs, action], -1).expand(len(biases[0]), -1, -1)
+        for i, (w, b) in enumerate(zip(weights, biases)):
+            h = torch.baddbmm(b, h, w)
             if i < len(self.weights) - 1:
                 h = torch.relu(h)
         return h.squeeze(-1)
@@ -229,7 +231,7 @@ class ReplayBuffer:
 # ---------------------------------------------------------------------------------------------
 # Algorithm 1, step 4: propensity beta~ of each buffer action under the current actor
 # ---------------------------------------------------------------------------------------------
-def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=6):
+def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=4):
     """Fit an L2-regularised logistic classifier, buffer actions z = +1, actor actions z = -1, with
     `steps` Newton steps from w = 0 (mean log-loss + l2 |w|^2, intercept not penalised); then
     beta = P(z=-1|u) / P(z=+1|u) = exp(-(w.u + b)) at each buffer action, min-max normalised over
@@ -239,12 +241,12 @@ def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=6):
     x = torch.cat([torch.cat([buffer_actions, policy_actions]), buffer_actions.new_ones(2 * n, 1)], 1)
     z = torch.cat([buffer_actions.new_ones(n), buffer_actions.new_zeros(n)])  # 1: buffer, 0: actor
     penalty = torch.cat([buffer_actions.new_full((dim,), 2 * l2), buffer_actions.new_full((1,), 1e-6)])
-    w = buffer_actions.new_zeros(dim + 1)
+    w, ridge = buffer_actions.new_zeros(dim + 1), torch.diag(penalty)
     for _ in range(steps):  # Newton (IRLS): w <- w - H^-1 g
         p = torch.sigmoid(x @ w)
         grad = x.T @ (p - z) / (2 * n) + penalty * w
-        hess = (x.T * (p * (1 - p))) @ x / (2 * n) + torch.diag(penalty)
-        w = w - torch.linalg.solve(hess, grad)
+        hess = (x.T * (p * (1 - p) / (2 * n))) @ x + ridge
+        w = w - torch.linalg.solve_ex(hess, grad).result
     logits = x @ w
     accuracy = ((logits > 0) == (z > 0)).float().mean()
     logit = logits[:n]

@@ -175,9 +175,11 @@ class Critic(nn.Module):
 
     def forward(self, obs, action, first=None):
         """Q_1..Q_n(x, u); first=k evaluates only Q_1..Q_k."""
-        h = torch.cat([obs, action], -1).expand(first or len(self.biases[0]), -1, -1)
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b[:first], h, w[:first])
+        weights, biases = (self.weights, self.biases) if first is None else \
+            ([w[:first] for w in self.weights], [b[:first] for b in self.biases])
+        h = torch.cat([obs, action], -1).expand(len(biases[0]), -1, -1)
+        for i, (w, b) in enumerate(zip(weights, biases)):
+            h = torch.baddbmm(b, h, w)
             if i < len(self.weights) - 1:
                 h = torch.relu(h)
         return h.squeeze(-1)
