@@ -619,7 +619,8 @@ def main(argv=None):
                          + (f", checkpoint {checkpoint_path}: continue with --resume {checkpoint_path}" if args.save_model else ""))
     if args.capture_video and step == args.total_timesteps:
         record_video(actor, args.env, args.seed, run_dir / "videos")
-    print(f"done at step {step}: eval return {last_eval:.2f}; logs in {run_dir}")
+    print(f"{'done' if step == args.total_timesteps else 'stopped (--stop-after-step)'} at step {step}: "
+          f"eval return {last_eval:.2f}; logs in {run_dir}")
     return {"run_dir": str(run_dir), "step": step, "eval_return": last_eval}
 
 
