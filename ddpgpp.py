@@ -399,6 +399,7 @@ def format_row(row):
 def main(argv=None):
     args = parse_args(argv)
     check_args(args)
+    args.exp_name = args.exp_name or ALGO
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           "cpu" if args.device == "auto" else args.device)
     if args.threads > 0:
