@@ -216,11 +216,16 @@ class ReplayBuffer:
         return Batch(rows[:, :o], rows[:, o:o + a], rows[:, o + a], rows[:, o + a + 1], rows[:, o + a + 2:])
 
     def state_dict(self):
-        return {"data": self.data[:self.size].cpu(), "ptr": self.ptr, "size": self.size}
+        return {"data": self.data[:self.size].cpu(), "ptr": self.ptr, "capacity": self.capacity}
 
     def load_state_dict(self, state):
-        self.size, self.ptr = state["size"], state["ptr"]
-        self.data[:self.size] = state["data"].to(self.data.device)
+        """The saved rows as they were; under another capacity, the newest ones, oldest first."""
+        data, self.ptr = state["data"], state["ptr"]
+        if state["capacity"] != self.capacity:
+            data = torch.cat([data[self.ptr:], data[:self.ptr]])[-self.capacity:]
+            self.ptr = len(data) % self.capacity
+        self.size = len(data)
+        self.data[:self.size] = data.to(self.data.device)
 
 
 # ---------------------------------------------------------------------------------------------

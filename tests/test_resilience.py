@@ -201,3 +201,21 @@ def test_resume_refuses_a_checkpoint_of_another_file(ddpg, td3, tmp_path):
     with pytest.raises(SystemExit) as error:
         train(td3, "--total-timesteps", "800", "--resume", str(tmp_path / "r" / "model.pt"))
     assert "algo 'ddpg'" in str(error.value.code) and "'td3'" in str(error.value.code)
+
+
+@pytest.mark.parametrize("capacity", [3, 5, 10])
+def test_buffer_state_survives_a_change_of_capacity(algo, capacity):
+    """A saved, wrapped buffer restores as it was, or under another capacity as its newest rows in order."""
+    buffer = algo.ReplayBuffer(5, 1, 1, "cpu")
+    for i in range(7):  # rows 2..6 remain, the write position at 2
+        buffer.add(np.array([i]), np.array([0.0]), float(i), False, np.array([i + 1]))
+    restored = algo.ReplayBuffer(capacity, 1, 1, "cpu")
+    restored.load_state_dict(buffer.state_dict())
+    if capacity == 5:
+        assert torch.equal(restored.data, buffer.data) and restored.ptr == buffer.ptr
+    else:
+        kept = [2.0, 3.0, 4.0, 5.0, 6.0][-capacity:]
+        assert restored.data[:restored.size, 0].tolist() == kept and restored.ptr == len(kept) % capacity
+    restored.add(np.array([7]), np.array([0.0]), 7.0, False, np.array([8]))  # overwrites the oldest row only
+    assert sorted(restored.data[:restored.size, 0].tolist())[-1] == 7.0
+    assert restored.size == min(capacity, len(kept if capacity != 5 else range(5)) + 1)
