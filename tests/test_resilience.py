@@ -211,11 +211,11 @@ def test_buffer_state_survives_a_change_of_capacity(algo, capacity):
         buffer.add(np.array([i]), np.array([0.0]), float(i), False, np.array([i + 1]))
     restored = algo.ReplayBuffer(capacity, 1, 1, "cpu")
     restored.load_state_dict(buffer.state_dict())
+    kept = [2.0, 3.0, 4.0, 5.0, 6.0][-capacity:]
     if capacity == 5:
         assert torch.equal(restored.data, buffer.data) and restored.ptr == buffer.ptr
     else:
-        kept = [2.0, 3.0, 4.0, 5.0, 6.0][-capacity:]
         assert restored.data[:restored.size, 0].tolist() == kept and restored.ptr == len(kept) % capacity
-    restored.add(np.array([7]), np.array([0.0]), 7.0, False, np.array([8]))  # overwrites the oldest row only
-    assert sorted(restored.data[:restored.size, 0].tolist())[-1] == 7.0
-    assert restored.size == min(capacity, len(kept if capacity != 5 else range(5)) + 1)
+    restored.add(np.array([7]), np.array([0.0]), 7.0, False, np.array([8]))  # replaces the oldest row, if full
+    values = sorted(restored.data[:restored.size, 0].tolist())
+    assert values == sorted(kept + [7.0])[-capacity:]
