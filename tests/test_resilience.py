@@ -219,3 +219,12 @@ def test_buffer_state_survives_a_change_of_capacity(algo, capacity):
     restored.add(np.array([7]), np.array([0.0]), 7.0, False, np.array([8]))  # replaces the oldest row, if full
     values = sorted(restored.data[:restored.size, 0].tolist())
     assert values == sorted(kept + [7.0])[-capacity:]
+
+
+def test_soft_update_records_no_autograd_history(algo):
+    """Polyak steps on the targets must not build a graph (it grew by about 7 KB a step, without end)."""
+    online, target = algo.Critic(3, 1, 8, 2), algo.Critic(3, 1, 8, 2)
+    target.requires_grad_(False)
+    for _ in range(3):
+        algo.soft_update(target, online, 0.5)
+    assert all(p.grad_fn is None and not p.requires_grad for p in target.parameters())
