@@ -248,6 +248,7 @@ def actor_loss(obs, action, critic):
     return -critic(obs, action, first=1)[0].mean()
 
 
+@torch.no_grad()  # else each in-place step is recorded by autograd, and the graph grows without end
 def soft_update(target, online, tau):
     """Step 6: target <- (1 - tau) target + tau online, for every parameter."""
     torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
