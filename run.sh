@@ -1,0 +1,363 @@
+#!/usr/bin/env bash
+# run.sh: the paper's experiments as grids of runs of ddpg.py, td3.py and ddpgpp.py, run here
+# (a few at once) or submitted as one SLURM job array. `./run.sh --help` lists everything.
+set -euo pipefail
+
+KIT=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+((BASH_VERSINFO[0] * 100 + BASH_VERSINFO[1] >= 403)) || { echo "run.sh needs bash >= 4.3 (macOS: brew install bash)" >&2; exit 1; }
+if [[ -x $KIT/.venv/bin/python ]]; then PY=$KIT/.venv/bin/python; else PY=python3; fi
+
+usage() {
+  cat <<'EOF'
+usage: ./run.sh EXPERIMENT [options] [-- extra flags for every run]
+       ./run.sh test [pytest args]      ./run.sh bench [--env E] [--runs N] [--steps N] [-- FLAGS]
+
+Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
+  table1      HalfCheetah Walker2d Hopper Humanoid Ant Swimmer x ddpg td3 ddpgpp, 10 seeds (Table 1)
+  delay       td3 --policy-frequency 1 2 8 16 on HalfCheetah and Hopper, 10 seeds (the delay figure)
+  propensity  Humanoid: td3, ddpgpp, ddpgpp --propensity, 10 seeds (Fig. 4)
+  adroit      AdroitHandDoor-v1 (needs gymnasium-robotics): td3, ddpgpp, 10 seeds, 3M steps
+              (the paper states no budget; 3M is our choice); plot.py reports the success rate
+  ablation    ddpgpp on Hopper with one ingredient switched off at a time: --policy-frequency 2,
+              --policy-noise 0.2, --no-actor-min-q, --propensity; and plain ddpgpp, 10 seeds
+  quick       a laptop budget: Hopper and HalfCheetah at 100k steps, 3 seeds, ddpg td3 ddpgpp,
+              plus ddpgpp --propensity on Hopper
+  smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
+  test        the test suite: python -m pytest -n 2 -q [pytest args]
+  bench       speed: SPS after learning starts of each file at batch 100 and 256 on Hopper-v4 (median
+              of 5 runs), FLOPs per step and the fp32 matmul roofline; options --env --runs --steps,
+              and -- FLAGS for every run (e.g. -- --device cuda --compile)
+
+The paper's per-env settings (Appendix A): learning starts 10000 for HalfCheetah and Ant, else
+1000; learning rate 1e-4 for Humanoid (else each file's default); 3M steps for Hopper, 10M for the
+rest. Every run gets learning starts min(paper, steps/10), --eval-every min(5000, steps/10),
+--log-every min(1000, eval every), --checkpoint-every min(50000, steps/10).
+
+Options:
+  --seeds N          seeds 1..N (default: the experiment's)
+  --steps N          every run's budget (default: the experiment's or the paper's per env)
+  --env ENV          run the experiment's methods on ENV instead of its envs (e.g. ablation on
+                     Walker2d); a name without -vN gets --env-version
+  --env-version 4|5  MuJoCo env version (default 4)
+  --jobs N           runs at once on this machine (default 1), each with --threads nproc/N (>= 1);
+                     with --slurm, at most N array tasks at once (default: no limit)
+  --output-dir DIR   folder of the run folders (default runs)
+  --dry-run          print the commands (with --slurm: the sbatch script) and run nothing
+  --slurm            submit the grid as one SLURM job array, one run per task, instead of running
+                     it here; the script is kept as DIR/sbatch-EXPERIMENT-TIME.sh
+  --partition P, --time T, --mem M, --account A
+                     passed to sbatch as #SBATCH lines (with --slurm)
+  --cpus-per-task N  CPUs of each array task, also its --threads (with --slurm; default 1)
+  -h, --help         this text
+  -- FLAGS           appended to every run's command (e.g. -- --device cuda --save-buffer)
+
+Runs: each run's folder is DIR/<experiment>__<env>__<method>[__<flag-tag>]__s<seed>, e.g.
+quick__Hopper-v4__ddpgpp__propensity__s1 (its --run-name; --exp-name is the experiment). A rerun
+skips finished runs (metrics.csv ends at the total step with an eval return), resumes unfinished
+ones that have a checkpoint (--resume DIR/model.pt; also how a larger --steps extends a run), and
+moves unfinished ones without a checkpoint aside to DIR.stale-TIME before starting them again.
+Each run's stdout and stderr go to its folder's run.log (appended on resume). Ctrl-C or SIGTERM
+stops every run cleanly with a checkpoint; run the same command again to go on.
+With --slurm each array task does the same skip/resume itself, then execs python; a task gets
+SIGTERM 300 s before its time limit (#SBATCH --signal=B:TERM@300) and checkpoints; a preempted
+task is requeued (#SBATCH --requeue) and resumes; after a time limit, submit again to go on.
+Tables and plots of finished or partial sweeps: python plot.py [--runs DIR] [EXPERIMENT ...].
+EOF
+}
+
+die() { echo "run.sh: error: $*" >&2; exit 1; }
+
+# ---------------------------------------------------------------------------------------------
+# The experiments, as data: one or more lines each of
+#   name  seeds  steps (paper: the per-env budget)  envs ... | methods ...
+# a method is an algorithm file, or file:--flag[=value] (the flag also names the run)
+# ---------------------------------------------------------------------------------------------
+GRIDS="
+table1      10  paper    HalfCheetah Walker2d Hopper Humanoid Ant Swimmer | ddpg td3 ddpgpp
+delay       10  paper    HalfCheetah Hopper | td3:--policy-frequency=1 td3:--policy-frequency=2 td3:--policy-frequency=8 td3:--policy-frequency=16
+propensity  10  paper    Humanoid | td3 ddpgpp ddpgpp:--propensity
+adroit      10  3000000  AdroitHandDoor-v1 | td3 ddpgpp
+ablation    10  paper    Hopper | ddpgpp ddpgpp:--policy-frequency=2 ddpgpp:--policy-noise=0.2 ddpgpp:--no-actor-min-q ddpgpp:--propensity
+quick       3   100000   Hopper HalfCheetah | ddpg td3 ddpgpp
+quick       3   100000   Hopper | ddpgpp:--propensity
+smoke       2   2000     Pendulum-v1 | ddpgpp
+"
+
+# The paper's per-env settings (Appendix A, Table 1): burn-in, budget, learning rate (empty: the file's)
+paper_settings() {
+  case $1 in HalfCheetah-*|Ant-*) paper_learning_starts=10000 ;; *) paper_learning_starts=1000 ;; esac
+  case $1 in Hopper-*) paper_steps=3000000 ;; *) paper_steps=10000000 ;; esac
+  case $1 in Humanoid-*) paper_learning_rate=1e-4 ;; *) paper_learning_rate="" ;; esac
+}
+
+# Options
+EXPERIMENT="" SEEDS="" STEPS="" ENV_ID="" ENV_VERSION=4 JOBS=1 JOBS_SET="" OUT=runs DRY_RUN="" SLURM=""
+PARTITION="" TIME="" MEM="" ACCOUNT="" CPUS=1 EXTRA=()
+parse_options() {
+  while (($#)); do
+    case $1 in
+      -h|--help) usage; exit 0 ;;
+      --seeds|--steps|--env|--env-version|--jobs|--output-dir|--partition|--time|--mem|--account|--cpus-per-task)
+        (($# >= 2)) || die "$1 needs a value"
+        case $1 in
+          --seeds) SEEDS=$2 ;; --steps) STEPS=$2 ;; --env) ENV_ID=$2 ;; --env-version) ENV_VERSION=$2 ;;
+          --jobs) JOBS=$2 JOBS_SET=1 ;; --output-dir) OUT=$2 ;; --partition) PARTITION=$2 ;;
+          --time) TIME=$2 ;; --mem) MEM=$2 ;; --account) ACCOUNT=$2 ;; --cpus-per-task) CPUS=$2 ;;
+        esac
+        shift ;;
+      --dry-run) DRY_RUN=1 ;;
+      --slurm) SLURM=1 ;;
+      --) shift; EXTRA=("$@"); break ;;
+      -*) die "unknown option $1 (see --help)" ;;
+      *) [[ -z $EXPERIMENT ]] || die "one experiment at a time (got $EXPERIMENT and $1)"; EXPERIMENT=$1 ;;
+    esac
+    shift
+  done
+  [[ -n $EXPERIMENT ]] || { usage >&2; exit 1; }
+  local n
+  for n in "$SEEDS" "$STEPS" "$JOBS" "$CPUS"; do
+    [[ -z $n || $n =~ ^[1-9][0-9]*$ ]] || die "--seeds, --steps, --jobs and --cpus-per-task take positive integers, got $n"
+  done
+  [[ $ENV_VERSION == 4 || $ENV_VERSION == 5 ]] || die "--env-version must be 4 or 5, got $ENV_VERSION"
+  grep -q "^$EXPERIMENT " <<<"$GRIDS" || die "unknown experiment $EXPERIMENT (see --help)"
+  [[ $OUT == /* ]] || OUT=$PWD/$OUT
+}
+
+# ---------------------------------------------------------------------------------------------
+# The grid: fills DIRS, TOTALS and CMDS (each a shell-quoted command) for $EXPERIMENT
+# ---------------------------------------------------------------------------------------------
+DIRS=() TOTALS=() CMDS=()
+build_grid() {
+  local threads=$CPUS cpus exp seeds steps rest env method algo flag name seed total tenth eval_every quoted
+  local paper_learning_starts paper_steps paper_learning_rate
+  cpus=$(nproc 2>/dev/null || getconf _NPROCESSORS_ONLN)
+  [[ -n $SLURM ]] || threads=$((cpus / JOBS > 0 ? cpus / JOBS : 1))
+  local -a envs methods cmd
+  while read -r exp seeds steps rest; do
+    [[ $exp == "$EXPERIMENT" ]] || continue
+    read -ra envs <<<"${ENV_ID:-${rest%%|*}}"
+    read -ra methods <<<"${rest#*|}"
+    for seed in $(seq "${SEEDS:-$seeds}"); do
+      for env in "${envs[@]}"; do
+        [[ $env == *-v[0-9]* ]] || env=$env-v$ENV_VERSION
+        paper_settings "$env"
+        total=${STEPS:-$steps}
+        [[ $total == paper ]] && total=$paper_steps
+        tenth=$((total / 10 > 0 ? total / 10 : 1))
+        eval_every=$((tenth < 5000 ? tenth : 5000))
+        for method in "${methods[@]}"; do
+          algo=${method%%:*} flag=${method#"$algo"} flag=${flag#:}
+          name=${EXPERIMENT}__${env}__${algo}${flag:+__${flag#--}}__s${seed}
+          name=${name//=/-}
+          cmd=("$PY" "$KIT/$algo.py" --env "$env" --seed "$seed" --total-timesteps "$total"
+            --learning-starts $((tenth < paper_learning_starts ? tenth : paper_learning_starts))
+            --eval-every "$eval_every" --log-every $((eval_every < 1000 ? eval_every : 1000))
+            --checkpoint-every $((tenth < 50000 ? tenth : 50000)) --threads "$threads"
+            --exp-name "$EXPERIMENT" --run-name "$name" --output-dir "$OUT"
+            ${paper_learning_rate:+--learning-rate "$paper_learning_rate"} ${flag:+"$flag"} "${EXTRA[@]}")
+          printf -v quoted '%q ' "${cmd[@]}"
+          DIRS+=("$OUT/$name") TOTALS+=("$total") CMDS+=("$quoted")
+        done
+      done
+    done
+  done <<<"$GRIDS"
+}
+
+# ---------------------------------------------------------------------------------------------
+# One run: its state, and its launch (also written into the SLURM script, so keep them plain)
+# ---------------------------------------------------------------------------------------------
+# finished (metrics.csv ends at step TOTAL with an eval return), resume (a checkpoint), stale, new
+run_state() {
+  local dir=$1 total=$2
+  if [[ -f $dir/metrics.csv ]] && awk -F, -v total="$total" '
+      NR == 1 { for (i = 1; i <= NF; i++) if ($i == "eval_return") col = i; next }
+      { step = $1; ev = $col }
+      END { exit !(col && step == total && ev != "") }' "$dir/metrics.csv"; then
+    echo finished
+  elif [[ -f $dir/model.pt ]]; then echo resume
+  elif [[ -e $dir ]]; then echo stale
+  else echo new
+  fi
+}
+
+# launch DIR TOTAL COMMAND...: skip, resume or restart the run, then exec it, logging to DIR/run.log
+launch() {
+  local dir=$1 total=$2
+  shift 2
+  case $(run_state "$dir" "$total") in
+    finished) echo "skip $dir: finished"; exit 0 ;;
+    resume) echo "resume $dir"; set -- "$@" --resume "$dir/model.pt" ;;
+    stale) echo "move aside $dir: unfinished, no checkpoint"; mv "$dir" "$dir.stale-$(date +%Y%m%d-%H%M%S)" ;;
+  esac
+  mkdir -p "$dir"
+  exec "$@" >>"$dir/run.log" 2>&1
+}
+
+# ---------------------------------------------------------------------------------------------
+# The three ways to run a grid: print it, run it here, submit it to SLURM
+# ---------------------------------------------------------------------------------------------
+print_grid() {
+  local i
+  for i in "${!DIRS[@]}"; do
+    case $(run_state "${DIRS[i]}" "${TOTALS[i]}") in
+      finished) echo "# skip ${DIRS[i]}: finished" ;;
+      resume) echo "# resume ${DIRS[i]}"; echo "${CMDS[i]}--resume $(printf '%q' "${DIRS[i]}/model.pt")" ;;
+      stale) echo "# move aside ${DIRS[i]}: unfinished, no checkpoint"; echo "${CMDS[i]}" ;;
+      new) echo "${CMDS[i]}" ;;
+    esac
+  done
+}
+
+run_local() {
+  local i n=${#DIRS[@]} running=0 failed=0 skipped=0 state
+  local -a pids=() cmd
+  local again="stopped: the runs checkpointed; run the same command again to go on"
+  trap 'wait; echo "$again"; exit 130' INT                                 # the runs got Ctrl-C too
+  trap 'kill -TERM "${pids[@]}" 2>/dev/null; wait; echo "$again"; exit 143' TERM
+  for i in "${!DIRS[@]}"; do
+    state=$(run_state "${DIRS[i]}" "${TOTALS[i]}")
+    if [[ $state == finished ]]; then skipped=$((skipped + 1)); continue; fi
+    if ((running >= JOBS)); then wait -n || failed=$((failed + 1)); running=$((running - 1)); fi
+    eval "cmd=(${CMDS[i]})"
+    (launch "${DIRS[i]}" "${TOTALS[i]}" "${cmd[@]}" >/dev/null) &
+    pids+=($!) running=$((running + 1))
+    echo "[$((i + 1))/$n] $(date +%H:%M:%S) $state: ${DIRS[i]} (log: run.log)"
+  done
+  while ((running > 0)); do wait -n || failed=$((failed + 1)); running=$((running - 1)); done
+  echo "$EXPERIMENT: $n runs: $skipped finished before, $((n - skipped - failed)) ran, $failed failed or stopped (see their run.log)"
+  ((failed == 0))
+}
+
+slurm_script() {
+  local i n=${#DIRS[@]} option
+  echo "#!/usr/bin/env bash"
+  echo "# run.sh $EXPERIMENT: $n runs, one per array task"
+  echo "#SBATCH --job-name=ddpgpp-$EXPERIMENT"
+  echo "#SBATCH --array=0-$((n - 1))${JOBS_SET:+%$JOBS}"
+  echo "#SBATCH --cpus-per-task=$CPUS"
+  echo "#SBATCH --output=$OUT/slurm-%A_%a.out"
+  echo "#SBATCH --signal=B:TERM@300"
+  echo "#SBATCH --requeue"
+  for option in partition="$PARTITION" time="$TIME" mem="$MEM" account="$ACCOUNT"; do
+    [[ -z ${option#*=} ]] || echo "#SBATCH --$option"
+  done
+  echo "set -euo pipefail"
+  declare -f run_state launch
+  # shellcheck disable=SC2016  # expanded by the array task
+  echo 'case $SLURM_ARRAY_TASK_ID in'
+  for i in "${!DIRS[@]}"; do
+    echo "  $i) launch $(printf '%q %q' "${DIRS[i]}" "${TOTALS[i]}") ${CMDS[i]};;"
+  done
+  # shellcheck disable=SC2016
+  echo '  *) echo "no run for array task $SLURM_ARRAY_TASK_ID" >&2; exit 1 ;;'
+  echo 'esac'
+}
+
+submit_slurm() {
+  command -v sbatch >/dev/null || die "--slurm needs sbatch (SLURM's client) on this machine"
+  mkdir -p "$OUT"
+  local script job
+  script=$OUT/sbatch-$EXPERIMENT-$(date +%Y%m%d-%H%M%S).sh
+  slurm_script >"$script"
+  job=$(sbatch --parsable "$script")
+  echo "submitted array job ${job%%;*} ($script): ${#DIRS[@]} runs, logs in $OUT/*/run.log"
+}
+
+# The speed benchmark: steps per second after learning starts (median of --runs short in-process
+# runs), FLOPs of one step (counted by torch), and this machine's fp32 matmul throughput
+bench() {
+  local env=Hopper-v4 runs=5 steps=600 starts=300
+  while (($#)); do
+    case $1 in
+      --env) env=$2; shift ;; --runs) runs=$2; shift ;; --steps) steps=$2; shift ;; --learning-starts) starts=$2; shift ;;
+      --) shift; break ;;
+      *) die "bench takes --env ENV --runs N --steps N --learning-starts N [-- flags for every run], got $1" ;;
+    esac
+    shift
+  done
+  cd "$KIT"
+  "$PY" - "$env" "$runs" "$steps" "$starts" "$@" <<'EOF'
+import csv, importlib.util, io, contextlib, statistics, sys, tempfile, time
+from pathlib import Path
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+env, runs, steps, starts = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+extra = sys.argv[5:]
+root = Path.cwd()
+modules = {}
+
+
+def load(name):
+    if name not in modules:
+        spec = importlib.util.spec_from_file_location(f"bench_{name}", root / f"{name}.py")
+        modules[name] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(modules[name])
+    return modules[name]
+
+
+def train(name, flags, total, out):
+    """One quiet in-process run; returns the run folder."""
+    argv = ["--env", env, "--total-timesteps", str(total), "--learning-starts", str(starts), "--eval-every", str(10**9),
+            "--eval-episodes", "1", "--log-every", str((total - starts) // 4), "--no-save-model",
+            "--output-dir", out, "--run-name", f"r{time.time_ns()}", *flags, *extra]
+    with contextlib.redirect_stdout(io.StringIO()):
+        return Path(load(name).main(argv)["run_dir"])
+
+
+def matmul_gflops(n=256, reps=300):
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(20):
+        a @ b
+    t = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
+
+
+configs = [(name, flags + ["--batch-size", str(batch)], label)
+           for batch in (100, 256)
+           for name, flags, label in (("ddpg", [], "ddpg.py"), ("td3", [], "td3.py"), ("ddpgpp", [], "ddpgpp.py"),
+                                      ("ddpgpp", ["--propensity"], "ddpgpp.py --propensity"))]
+with tempfile.TemporaryDirectory() as out:
+    peak_before = matmul_gflops()
+    rows = []
+    for name, flags, label in configs:
+        # FLOPs of one step after learning starts: the difference of two short runs, per extra step
+        counts = []
+        for total in (starts + 10, starts + 30):
+            with FlopCounterMode(display=False) as counter:
+                train(name, flags, total, out)
+            counts.append(counter.get_total_flops())
+        flops = (counts[1] - counts[0]) / 20
+        sps = []
+        for _ in range(runs):
+            with open(train(name, flags, starts + steps, out) / "metrics.csv") as f:
+                rows_ = [r for r in csv.DictReader(f) if int(r["step"]) > starts]
+            sps.append(statistics.median(float(r["sps"]) for r in rows_[1:] or rows_))
+        rows.append((label, flags[-1], statistics.median(sps), min(sps), max(sps), flops))
+    peak = (peak_before + matmul_gflops()) / 2
+print(f"\n{env}, {runs} runs of {steps} steps after {starts} random ones, torch {torch.__version__}, "
+      f"{torch.get_num_threads()} threads; fp32 256x256x256 matmul: {peak:.0f} GFLOP/s (mean of start and end)\n")
+print("| file | batch | SPS (median) | min-max | MFLOP / step | GFLOP/s | % of fp32 matmul |")
+print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+for label, batch, sps, lo, hi, flops in rows:
+    print(f"| {label} | {batch} | {sps:.0f} | {lo:.0f}-{hi:.0f} | {flops / 1e6:.0f} | {sps * flops / 1e9:.0f} | "
+          f"{100 * sps * flops / 1e9 / peak:.0f} % |")
+EOF
+}
+
+# ---------------------------------------------------------------------------------------------
+# Dispatch
+# ---------------------------------------------------------------------------------------------
+case ${1:-} in
+  test) shift; cd "$KIT"; exec "$PY" -m pytest -n 2 -q "$@" ;;
+  bench) shift; bench "$@"; exit ;;
+esac
+parse_options "$@"
+build_grid
+if [[ -n $SLURM && -n $DRY_RUN ]]; then slurm_script
+elif [[ -n $SLURM ]]; then submit_slurm
+elif [[ -n $DRY_RUN ]]; then print_grid
+else run_local
+fi
