@@ -410,7 +410,8 @@ def main(argv=None):
                           "cpu" if args.device == "auto" else args.device)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    torch.use_deterministic_algorithms(args.torch_deterministic)
+    if args.torch_deterministic:  # (imports torch's compiler stack, about 3 s, so only when asked)
+        torch.use_deterministic_algorithms(True)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -444,7 +445,8 @@ def main(argv=None):
             record_video(actor, args.env, args.seed, Path(args.checkpoint).parent / "videos")
         return {"eval_return": mean, "eval_std": std, "eval_success": success}
 
-    # The run folder: never overwrite another run's files
+    # The run folder: never overwrite another run's files (a refused --resume leaves its run as it was)
+    ckpt = load_checkpoint(args.resume, args, obs_dim, act_dim) if args.resume else None
     if args.resume:
         run_dir = Path(args.resume).parent
     else:
@@ -460,12 +462,11 @@ def main(argv=None):
     (run_dir / "config.json").write_text(json.dumps(config, indent=2))
     checkpoint_path = run_dir / "model.pt"
 
-    buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    buffer = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # torch.empty: pages are touched as it fills
     start_step, updates, obs = 0, 0, None
     env.reset(seed=args.seed)
     eval_env.reset(seed=args.seed + 100)
     if args.resume:
-        ckpt = load_checkpoint(args.resume, args, obs_dim, act_dim)
         for name, net in (("actor", actor), ("critic", critic), ("actor_target", actor_target),
                           ("critic_target", critic_target), ("actor_opt", actor_opt), ("critic_opt", critic_opt)):
             net.load_state_dict(ckpt[name])

@@ -58,7 +58,7 @@ def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path):
     run(algo, tmp_path, "whole", "--total-timesteps", 1400)
     run(algo, tmp_path, "split", "--total-timesteps", 1400, "--stop-after-step", 1000, "--save-buffer")
     first = torch.load(tmp_path / "split" / "model.pt", weights_only=False)
-    assert first["step"] == 1000 and first["episode_boundary"] and first["buffer"]["size"] == 1000
+    assert first["step"] == 1000 and first["episode_boundary"] and len(first["buffer"]["data"]) == 1000
     assert len(rows(tmp_path / "split" / "metrics.csv")) == 5  # rows at 200, 400, ..., 1000
     train(algo, "--total-timesteps", 1400, "--resume", str(tmp_path / "split" / "model.pt"), "--save-buffer")
     assert rows(tmp_path / "split" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")

@@ -1,0 +1,428 @@
+"""Each file implements the algorithm its name says: the target y, the actor's objective, the
+delays and Polyak steps of the training loop, the replay buffer and what the loop stores in it."""
+import copy
+import inspect
+
+import numpy as np
+import pytest
+import torch
+
+from algo_helpers import (FAST, N_CRITICS, TINY_LIMIT, TINY_TERMINAL_AT, ClipActor, linear_critic, load_ckpt,
+                          make_batch, noise_kwargs, register_tiny_env, run_main)
+
+OBS, ACT, GAMMA = 3, 2, 0.9
+LOW, HIGH = [-2.0, 0.0], [2.0, 1.0]  # asymmetric bounds, scale (2, 0.5)
+
+
+def bootstrap(batch, q_next):
+    """The tests' own r + gamma (1 - d) Q."""
+    return batch.rewards + GAMMA * (1 - batch.dones) * q_next
+
+
+def switching(q):
+    """Both heads are the minimum somewhere, so min, Q1 and Q2 give different answers."""
+    return bool((q[0] < q[1]).any() and (q[1] < q[0]).any())
+
+
+# ---------------------------------------------------------------------------------------------
+# The target y
+# ---------------------------------------------------------------------------------------------
+def test_ddpg_target_uses_its_single_target_critic_at_the_target_action(ddpg):
+    """DDPG: y = r + gamma (1-d) Q'(x', mu'(x')), Q' evaluated at the noiseless target action."""
+    batch, actor, critic = make_batch(ddpg, 64, OBS, ACT), ClipActor(LOW, HIGH), linear_critic(1, OBS, ACT)
+    y = ddpg.td_target(batch, actor, critic, GAMMA)
+    mu = actor(batch.next_obs)
+    assert all(torch.equal(a, mu) for a in critic.actions)
+    assert torch.allclose(y, bootstrap(batch, critic.heads(batch.next_obs, mu)[0]), atol=1e-6)
+
+
+def test_td3_target_is_the_min_of_twin_critics_at_the_smoothed_action(td3):
+    """TD3: y = r + gamma (1-d) min(Q1', Q2') at mu'(x') + noise, the noise actually there."""
+    torch.manual_seed(0)
+    batch, actor, critic = make_batch(td3, 64, OBS, ACT), ClipActor(LOW, HIGH), linear_critic(2, OBS, ACT)
+    y = td3.td_target(batch, actor, critic, GAMMA, **noise_kwargs(td3))
+    smoothed = critic.actions[-1]
+    assert not torch.allclose(smoothed, actor(batch.next_obs))
+    q = critic.heads(batch.next_obs, smoothed)
+    assert switching(q)
+    assert torch.allclose(y, bootstrap(batch, q.min(0).values), atol=1e-6)
+
+
+@pytest.mark.parametrize("policy_noise", [0.2, 5.0])
+def test_td3_target_noise_stays_within_the_clip_and_the_action_bounds(td3, policy_noise):
+    """TD3's smoothing noise is N(0, policy_noise) clipped to +-noise_clip, both in units of the
+    action scale, and the smoothed action stays in [low, high]."""
+    n, clip = 4096, 0.5
+    torch.manual_seed(0)
+    actor, critic = ClipActor(LOW, HIGH), linear_critic(2, OBS, ACT)
+    centre, low, high = (actor.low + actor.high) / 2, actor.low, actor.high
+    where = torch.cat([centre.expand(n // 2, -1), high.expand(n // 4, -1), low.expand(n // 4, -1)])
+    batch = make_batch(td3, n, OBS, ACT)._replace(next_obs=torch.cat([where, torch.zeros(n, OBS - ACT)], 1))
+    td3.td_target(batch, actor, critic, GAMMA, policy_noise=policy_noise, noise_clip=clip)
+    smoothed, mu = critic.actions[-1], actor(batch.next_obs)
+    noise = (smoothed - mu) / actor.scale
+    assert noise.abs().max() <= clip + 1e-5
+    assert (smoothed >= low).all() and (smoothed <= high).all()
+    at_centre, at_high, at_low = noise[:n // 2], noise[n // 2:3 * n // 4], noise[3 * n // 4:]
+    if policy_noise < clip:  # the Gaussian, barely clipped
+        assert torch.allclose(at_centre.std(0), torch.full((ACT,), policy_noise), atol=0.02)
+        assert at_centre.mean(0).abs().max() < 0.02
+    else:  # almost every draw is clipped to exactly +-clip scale
+        assert ((at_centre.abs() - clip).abs() < 1e-5).float().mean() > 0.9
+    assert (at_high <= 0).all() and (at_high < 0).any() and (at_low >= 0).all() and (at_low > 0).any()
+
+
+def test_ddpgpp_target_is_the_min_of_twin_critics_at_the_noiseless_target_action(ddpgpp):
+    """DDPG++ at its defaults: y = r + gamma (1-d) min(Q1', Q2')(x', mu'(x')), no noise, so the
+    same batch gives the same y twice."""
+    batch, actor, critic = make_batch(ddpgpp, 64, OBS, ACT), ClipActor(LOW, HIGH), linear_critic(2, OBS, ACT)
+    y = ddpgpp.td_target(batch, actor, critic, GAMMA, **noise_kwargs(ddpgpp))
+    again = ddpgpp.td_target(batch, actor, critic, GAMMA, **noise_kwargs(ddpgpp))
+    mu = actor(batch.next_obs)
+    assert torch.equal(y, again)
+    assert all(torch.equal(a, mu) for a in critic.actions)
+    q = critic.heads(batch.next_obs, mu)
+    assert switching(q)
+    assert torch.allclose(y, bootstrap(batch, q.min(0).values), atol=1e-6)
+
+
+def test_terminal_transitions_do_not_bootstrap_and_the_others_do(algo):
+    """d = 1: y = r exactly; d = 0 (a time-limit truncation included): y = r + gamma min Q'."""
+    batch, actor = make_batch(algo, 64, OBS, ACT), ClipActor(LOW, HIGH)
+    critic = linear_critic(N_CRITICS[algo.ALGO], OBS, ACT)
+    y = algo.td_target(batch, actor, critic, GAMMA, **noise_kwargs(algo))
+    done = batch.dones == 1
+    q = critic.heads(batch.next_obs, critic.actions[-1]).min(0).values
+    assert done.any() and (~done).any() and (q[~done].abs() > 1e-3).all()
+    assert torch.equal(y[done], batch.rewards[done])
+    assert torch.allclose(y[~done], bootstrap(batch, q)[~done], atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# The actor's objective
+# ---------------------------------------------------------------------------------------------
+def actor_gradient(loss_fn, action):
+    """The loss at `action` and its gradient with respect to the action."""
+    action = action.clone().requires_grad_()
+    loss = loss_fn(action)
+    return loss, torch.autograd.grad(loss, action)[0]
+
+
+def expected_actor(critic, obs, action, weights, use_min):
+    """The tests' own loss -mean(w Q) and its gradient, Q = min over heads or Q1."""
+    q = critic.heads(obs, action)
+    head = q.argmin(0) if use_min else torch.zeros(len(obs), dtype=torch.long)
+    chosen = q.gather(0, head[None])[0]
+    return -(weights * chosen).mean(), -(weights[:, None] * critic.C[head]) / len(obs)
+
+
+@pytest.fixture
+def actor_case():
+    """obs, actions and a two-headed linear critic whose minimum switches between heads."""
+    g = torch.Generator().manual_seed(1)
+    obs, actions = torch.randn(64, OBS, generator=g), torch.rand(64, ACT, generator=g) * 2 - 1
+    critic = linear_critic(2, OBS, ACT, seed=1)
+    assert switching(critic.heads(obs, actions))
+    return obs, actions, critic
+
+
+def test_ddpg_actor_gradient_comes_from_its_critic(ddpg):
+    """DDPG: the actor descends -mean Q(x, mu(x)) of its one critic."""
+    batch, critic = make_batch(ddpg, 64, OBS, ACT), linear_critic(1, OBS, ACT)
+    loss, grad = actor_gradient(lambda a: ddpg.actor_loss(batch.obs, a, critic), batch.actions)
+    want_loss, want_grad = expected_actor(critic, batch.obs, batch.actions, torch.ones(64), use_min=False)
+    assert torch.allclose(loss, want_loss, atol=1e-6) and torch.allclose(grad, want_grad, atol=1e-7)
+
+
+def test_td3_actor_gradient_comes_from_q1(td3, actor_case):
+    """TD3: the actor's gradient is that of Q1 alone, also where Q2 is the smaller."""
+    obs, actions, critic = actor_case
+    loss, grad = actor_gradient(lambda a: td3.actor_loss(obs, a, critic), actions)
+    want_loss, want_grad = expected_actor(critic, obs, actions, torch.ones(len(obs)), use_min=False)
+    assert torch.allclose(loss, want_loss, atol=1e-6) and torch.allclose(grad, want_grad, atol=1e-7)
+
+
+@pytest.mark.parametrize("min_q", [True, False], ids=["min_q", "q1"])
+@pytest.mark.parametrize("weighted", [False, True], ids=["unweighted", "beta"])
+def test_ddpgpp_actor_gradient_comes_from_min_q_or_q1_weighted_by_beta(ddpgpp, actor_case, min_q, weighted):
+    """DDPG++: the actor's gradient is that of beta~ min(Q1, Q2) (Q1 with min_q=False); beta~ = 1
+    without propensity."""
+    obs, actions, critic = actor_case
+    beta = torch.rand(len(obs), generator=torch.Generator().manual_seed(2)) if weighted else None
+    kwargs = {} if min_q else {"min_q": False}  # the default is min(Q1, Q2)
+    loss, grad = actor_gradient(lambda a: ddpgpp.actor_loss(obs, a, critic, beta, **kwargs), actions)
+    weights = torch.ones(len(obs)) if beta is None else beta
+    want_loss, want_grad = expected_actor(critic, obs, actions, weights, use_min=min_q)
+    assert torch.allclose(loss, want_loss, atol=1e-6) and torch.allclose(grad, want_grad, atol=1e-7)
+
+
+# ---------------------------------------------------------------------------------------------
+# The networks
+# ---------------------------------------------------------------------------------------------
+def test_critic_heads_are_independent_mlps_and_first_selects_q1(algo):
+    """Critic(...)(x, u) is (n, batch), head i the MLP of the i-th stacked weights; first=1 is Q1 only."""
+    torch.manual_seed(0)
+    n = 2
+    critic = algo.Critic(OBS, ACT, 8, n)
+    obs, action = torch.randn(5, OBS), torch.randn(5, ACT)
+    q = critic(obs, action)
+    assert q.shape == (n, 5)
+    for i in range(n):
+        h = torch.cat([obs, action], 1)
+        for layer, (w, b) in enumerate(zip(critic.weights, critic.biases)):
+            h = h @ w[i] + b[i]
+            h = torch.relu(h) if layer < len(critic.weights) - 1 else h
+        assert torch.allclose(q[i], h[:, 0], atol=1e-6)
+    assert critic(obs, action, first=1).shape == (1, 5)
+    assert torch.allclose(critic(obs, action, first=1), q[:1])
+    with torch.no_grad():
+        critic.weights[0][1].add_(1.0)
+    assert torch.allclose(critic(obs, action)[0], q[0]) and not torch.allclose(critic(obs, action)[1], q[1])
+
+
+def test_actor_maps_into_the_action_bounds(algo):
+    """Actor(x) = low + (net(x) + 1) scale, inside [low, high] even for extreme inputs."""
+    torch.manual_seed(0)
+    actor = algo.Actor(OBS, ACT, 8, np.array(LOW), np.array(HIGH))
+    obs = torch.randn(256, OBS) * 100
+    action = actor(obs)
+    assert torch.allclose(actor.scale, (torch.tensor(HIGH) - torch.tensor(LOW)) / 2)
+    assert torch.allclose(action, actor.low + (actor.net(obs) + 1) * actor.scale)
+    assert (action >= actor.low).all() and (action <= actor.high).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# The training loop's calls, traced through main()
+# ---------------------------------------------------------------------------------------------
+TRACED = {"ddpg": ("ddpg", []), "td3": ("td3", []), "ddpgpp": ("ddpgpp", []),
+          "ddpgpp-propensity": ("ddpgpp", ["--propensity"]),
+          "ddpgpp-propensity-q1": ("ddpgpp", ["--propensity", "--no-actor-min-q"])}
+
+
+@pytest.fixture(scope="module", params=list(TRACED))
+def traced(request, tmp_path_factory):
+    """A short run of main() with td_target and actor_loss wrapped: the arguments of each call, and
+    for td_target y and a second evaluation on the same batch (random state forked, run unchanged);
+    and the run's final checkpoint."""
+    name, extra = TRACED[request.param]
+    module = request.getfixturevalue(name)
+    calls = {"td_target": [], "actor_loss": []}
+    originals = {key: getattr(module, key) for key in calls}
+
+    def wrap(key):
+        def wrapper(*a, **k):
+            out = originals[key](*a, **k)
+            bound = inspect.signature(originals[key]).bind(*a, **k)
+            bound.apply_defaults()
+            record = dict(bound.arguments, out=out)
+            if key == "td_target":
+                with torch.random.fork_rng():
+                    record["again"] = originals[key](*a, **k)
+            calls[key].append(record)
+            return out
+        return wrapper
+
+    with pytest.MonkeyPatch.context() as mp:
+        for key in calls:
+            mp.setattr(module, key, wrap(key))
+        _, run_dir = run_main(module, tmp_path_factory.mktemp(request.param), *FAST, *extra, "--total-timesteps", "100",
+                              "--learning-starts", "96", "--eval-every", "100", "--eval-episodes", "1")
+    assert len(calls["td_target"]) == 4 and calls["actor_loss"]
+    return module, extra, calls, load_ckpt(run_dir / "model.pt")
+
+
+def test_main_target_uses_the_target_networks(traced):
+    """main's target always comes from the same actor and critic, the run's target networks: at the end
+    they hold the checkpoint's actor_target and critic_target, not its online networks."""
+    _, _, calls, ckpt = traced
+    for key, target, online in (("actor_target", "actor_target", "actor"), ("critic_target", "critic_target", "critic")):
+        nets = {id(c[key]): c[key] for c in calls["td_target"]}
+        assert len(nets) == 1
+        state = next(iter(nets.values())).state_dict()
+        assert all(torch.equal(state[n], ckpt[target][n]) for n in state)
+        assert not all(torch.equal(state[n], ckpt[online][n]) for n in state)
+    assert all(not c["out"].requires_grad for c in calls["td_target"])
+
+
+def test_target_networks_stay_out_of_autograd_during_training(traced):
+    """After the updates of a run the target networks are still frozen leaves: no parameter requires
+    grad or hangs on an autograd graph (which would grow with every soft update)."""
+    _, _, calls, _ = traced
+    for key in ("actor_target", "critic_target"):
+        for p in calls["td_target"][-1][key].parameters():
+            assert not p.requires_grad and p.grad_fn is None, key
+
+
+def test_main_target_is_noisy_only_in_td3(traced):
+    """The same batch gives the same y twice in DDPG and DDPG++ (no target noise), not in TD3."""
+    module, _, calls, _ = traced
+    same = [torch.equal(c["out"], c["again"]) for c in calls["td_target"]]
+    assert same == [module.ALGO != "td3"] * len(same)
+
+
+def test_main_actor_objective_follows_the_flags(traced):
+    """DDPG++'s actor objective takes min(Q1, Q2) unless --no-actor-min-q and beta~ with --propensity:
+    a batch of weights in [0, 1], min-max normalised, without gradient."""
+    module, extra, calls, _ = traced
+    if module.ALGO != "ddpgpp":
+        assert all(set(c) == {"obs", "action", "critic", "out"} for c in calls["actor_loss"])
+        return
+    for call in calls["actor_loss"]:
+        assert call["min_q"] is ("--no-actor-min-q" not in extra)
+        beta = call["beta_tilde"]
+        if "--propensity" not in extra:
+            assert beta is None
+            continue
+        assert beta.shape == (len(call["obs"]),) and not beta.requires_grad
+        assert beta.min() == 0 and beta.max() == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Delays and Polyak steps, from the checkpoints of a real run after each update
+# ---------------------------------------------------------------------------------------------
+LEARNING_STARTS, UPDATES, TAU = 40, 6, 0.25
+DELAYS = {"ddpg": ("ddpg", [], 1), "td3": ("td3", [], 2), "ddpgpp": ("ddpgpp", [], 1),
+          "ddpgpp-propensity": ("ddpgpp", ["--propensity"], 1), "td3-frequency-3": ("td3", ["--policy-frequency", "3"], 3)}
+NETS = ("actor", "critic", "actor_target", "critic_target")
+
+
+@pytest.fixture(scope="module", params=list(DELAYS))
+def delayed(request, tmp_path_factory):
+    """The networks checkpointed after the burn-in and after each of the first UPDATES updates of a
+    run with --checkpoint-every 1 (save_atomic wrapped to keep a copy of each), and the expected
+    policy frequency."""
+    name, extra, frequency = DELAYS[request.param]
+    module = request.getfixturevalue(name)
+    saved, original = {}, module.save_atomic
+
+    def keep(obj, path):
+        if obj["step"] >= LEARNING_STARTS:
+            saved[obj["step"] - LEARNING_STARTS] = copy.deepcopy({k: obj[k] for k in NETS + ("updates",)})
+        original(obj, path)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(module, "save_atomic", keep)
+        run_main(module, tmp_path_factory.mktemp(request.param), *FAST, *extra, "--total-timesteps", "1000",
+                 "--learning-starts", str(LEARNING_STARTS), "--stop-after-step", str(LEARNING_STARTS + UPDATES),
+                 "--checkpoint-every", "1", "--eval-every", "1000", "--tau", str(TAU), "--learning-rate", "0.01")
+    assert sorted(saved) == list(range(UPDATES + 1)) and [saved[k]["updates"] for k in saved] == list(range(UPDATES + 1))
+    return saved, frequency
+
+
+def test_soft_update_is_an_exact_polyak_step_outside_autograd(algo):
+    """soft_update(target, online, tau): every target parameter becomes (1 - tau) target + tau online,
+    the online ones untouched, the target still a frozen leaf even when online requires grad."""
+    torch.manual_seed(0)
+    online, target = algo.Critic(OBS, ACT, 8, 2), algo.Critic(OBS, ACT, 8, 2)
+    target.requires_grad_(False)
+    before = [p.clone() for p in target.parameters()]
+    online_before = [p.clone() for p in online.parameters()]
+    algo.soft_update(target, online, 0.3)
+    for old, new, towards, towards_before in zip(before, target.parameters(), online.parameters(), online_before):
+        assert torch.allclose(new, 0.7 * old + 0.3 * towards, rtol=1e-5, atol=1e-7)
+        assert torch.equal(towards, towards_before)
+        assert not new.requires_grad and new.grad_fn is None
+
+
+def changed(before, after):
+    return any(not torch.equal(before[k], after[k]) for k in before)
+
+
+def test_actor_and_targets_change_only_on_every_policy_frequency_th_update(delayed):
+    """Update k (counted from 1) changes the actor and all targets iff k % policy_frequency == 0
+    (TD3: every 2nd; DDPG, DDPG++: every one); the critic changes on every update."""
+    saved, frequency = delayed
+    for k in range(1, UPDATES + 1):
+        before, after = saved[k - 1], saved[k]
+        assert changed(before["critic"], after["critic"]), k
+        for net in ("actor", "actor_target", "critic_target"):
+            assert changed(before[net], after[net]) == (k % frequency == 0), (k, net)
+
+
+def test_targets_move_exactly_tau_towards_the_online_networks(delayed):
+    """On each policy update: target <- (1 - tau) target + tau online, online after this update."""
+    saved, frequency = delayed
+    for k in range(frequency, UPDATES + 1, frequency):
+        for target, online in (("actor_target", "actor"), ("critic_target", "critic")):
+            for name, old in saved[k - 1][target].items():
+                new, towards = saved[k][target][name], saved[k][online][name]
+                assert torch.allclose(new, (1 - TAU) * old + TAU * towards, rtol=1e-5, atol=1e-6), (k, target, name)
+            moved = max((saved[k][target][n] - saved[k - 1][target][n]).abs().max() for n in saved[k][target])
+            assert moved > 1e-3, (k, target)  # the check above is not vacuous
+
+
+# ---------------------------------------------------------------------------------------------
+# The replay buffer, and what the loop puts into it
+# ---------------------------------------------------------------------------------------------
+def transition(i):
+    """Transition i, every field encoding i in exactly representable numbers."""
+    return (np.array([i, i + 0.5, -i], np.float32), np.array([i / 8, -i / 8], np.float32), 10.0 + i,
+            i % 3 == 0, np.array([i + 1, i + 0.25, -i], np.float32))
+
+
+def sampled_indices(buffer, n=2000):
+    """The transitions i of n samples, each checked field by field against transition(i)."""
+    batch = buffer.sample(n)
+    assert [tuple(v.shape) for v in batch] == [(n, 3), (n, 2), (n,), (n,), (n, 3)]
+    found = set()
+    for row in zip(*batch):
+        i = int(row[0][0])
+        want = transition(i)
+        assert np.array_equal(row[0].numpy(), want[0]) and np.array_equal(row[1].numpy(), want[1])
+        assert float(row[2]) == want[2] and float(row[3]) == float(want[3])
+        assert np.array_equal(row[4].numpy(), want[4])
+        found.add(i)
+    return found
+
+
+def test_buffer_stores_and_samples_what_was_added(algo):
+    """Below capacity: size and ptr count the additions; samples are whole added transitions, all of them."""
+    buffer = algo.ReplayBuffer(10, 3, 2, torch.device("cpu"))
+    for i in range(6):
+        buffer.add(*transition(i))
+    assert buffer.size == 6 and buffer.ptr == 6
+    assert sampled_indices(buffer) == set(range(6))
+
+
+def test_buffer_wraps_around_at_capacity(algo):
+    """Past capacity the oldest transitions are overwritten: only the last `capacity` are sampled,
+    and state_dict round-trips them."""
+    buffer = algo.ReplayBuffer(4, 3, 2, torch.device("cpu"))
+    for i in range(10):
+        buffer.add(*transition(i))
+    assert buffer.size == 4 and buffer.ptr == 10 % 4
+    assert sampled_indices(buffer) == {6, 7, 8, 9}
+    copy_ = algo.ReplayBuffer(4, 3, 2, torch.device("cpu"))
+    copy_.load_state_dict(buffer.state_dict())
+    assert (copy_.size, copy_.ptr) == (4, 2) and sampled_indices(copy_) == {6, 7, 8, 9}
+
+
+def test_loop_stores_real_final_observations_and_termination_only(algo, tmp_path, monkeypatch):
+    """On a tiny env with a TimeLimit, every transition main stores is one real step (x' = x one step
+    later, never a final -> reset pair); a terminated one is marked done, a truncated one is not
+    and keeps its real final observation."""
+    added = []
+
+    class RecordingBuffer(algo.ReplayBuffer):
+        def add(self, obs, action, reward, terminated, next_obs):
+            added.append((np.array(obs, copy=True), float(reward), bool(terminated), np.array(next_obs, copy=True)))
+            super().add(obs, action, reward, terminated, next_obs)
+
+    monkeypatch.setattr(algo, "ReplayBuffer", RecordingBuffer)
+    steps = 40
+    run_main(algo, tmp_path, "--env", register_tiny_env(), "--total-timesteps", str(steps), "--learning-starts", "20",
+             "--batch-size", "8", "--hidden-size", "8", "--eval-every", str(steps), "--eval-episodes", "1",
+             "--threads", "1", "--no-save-model")
+    assert len(added) == steps
+    episodes = {}
+    for obs, reward, terminated, next_obs in added:
+        episode, t = next_obs
+        assert obs[0] == episode and t == obs[1] + 1 and reward == t
+        assert terminated == (episode % 2 == 0 and t == TINY_TERMINAL_AT)
+        episodes.setdefault(int(episode), []).append((int(obs[1]), terminated))
+    *complete, last = sorted(episodes)
+    assert complete == list(range(complete[0], last)) and len(complete) >= 4
+    for e in complete:
+        length = TINY_TERMINAL_AT if e % 2 == 0 else TINY_LIMIT
+        assert [t for t, _ in episodes[e]] == list(range(length))
+        assert episodes[e][-1][1] == (e % 2 == 0)  # terminated, or truncated with its real final x'

@@ -1,0 +1,139 @@
+"""DDPG++'s propensity_weights (Algorithm 1, step 4): a logistic classifier between the buffer's and
+the actor's actions, and beta~ = min-max normalised P(actor | u) / P(buffer | u) at the buffer's."""
+import math
+
+import pytest
+import torch
+from torch.overrides import TorchFunctionMode
+
+DIM, N = 3, 256
+# Tensor methods and functions that read device values back to the host
+HOST_SYNCS = {"item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__", "__index__", "nonzero",
+              "argwhere", "masked_select", "unique", "unique_consecutive", "equal", "allclose"}
+
+
+def bayes_accuracy(distance):
+    """Accuracy of the best classifier between N(0, I) and N(m, I), |m| = distance: Phi(|m| / 2)."""
+    return 0.5 * (1 + math.erf(distance / 2 / math.sqrt(2)))
+
+
+def rank_correlation(a, b):
+    """Spearman's rho (no ties)."""
+    ra, rb = (v.argsort().argsort().double() for v in (a, b))
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    return float((ra * rb).sum() / (ra.norm() * rb.norm()))
+
+
+@pytest.fixture
+def shifted():
+    """Buffer actions N(0, I), actor actions N(m, I), |m| = 1, dimension 3, batch 256, fixed seed."""
+    g = torch.Generator().manual_seed(0)
+    m = torch.ones(DIM) / math.sqrt(DIM)
+    return torch.randn(N, DIM, generator=g), torch.randn(N, DIM, generator=g) + m, m
+
+
+def test_accuracy_is_near_the_bayes_accuracy(ddpgpp, shifted):
+    """On N(0, I) against N(m, I) the classifier's accuracy is within 0.05 of Phi(|m| / 2)."""
+    buffer, policy, m = shifted
+    _, accuracy, _ = ddpgpp.propensity_weights(buffer, policy)
+    assert abs(float(accuracy) - bayes_accuracy(float(m.norm()))) <= 0.05
+
+
+def test_weights_rank_the_buffer_actions_like_the_true_density_ratio(ddpgpp, shifted):
+    """beta~ orders the buffer's actions like N(m, I) / N(0, I) = exp(m.u - |m|^2 / 2) (rho >= 0.95):
+    highest where the actor's actions are likeliest."""
+    buffer, policy, m = shifted
+    beta, _, _ = ddpgpp.propensity_weights(buffer, policy)
+    true_ratio = torch.exp(buffer @ m - m.dot(m) / 2)
+    assert rank_correlation(beta, true_ratio) >= 0.95
+
+
+def test_mean_beta_estimates_the_unit_mean_of_the_density_ratio(ddpgpp, shifted):
+    """The mean raw beta over the buffer's actions estimates E_buffer[p_actor / p_buffer] = 1."""
+    buffer, policy, _ = shifted
+    _, _, beta_mean = ddpgpp.propensity_weights(buffer, policy)
+    assert abs(float(beta_mean) - 1) <= 0.15
+
+
+def test_identical_sets_give_chance_accuracy_and_unit_weights(ddpgpp, shifted):
+    """The same actions on both sides: nothing to tell apart, accuracy 0.5, every beta~ (and beta) 1."""
+    buffer, _, _ = shifted
+    beta, accuracy, beta_mean = ddpgpp.propensity_weights(buffer, buffer.clone())
+    assert abs(float(accuracy) - 0.5) <= 0.05
+    assert torch.allclose(beta, torch.ones(N)) and abs(float(beta_mean) - 1) < 1e-3
+
+
+def test_weights_are_min_max_normalised_into_0_1_and_carry_no_gradient(ddpgpp, shifted):
+    """beta~ spans exactly [0, 1] on a non-degenerate batch; no output carries gradient back to
+    the actor's actions even when they require it (beta~ weights the actor loss as a constant)."""
+    buffer, policy, _ = shifted
+    policy = policy.clone().requires_grad_()
+    outputs = ddpgpp.propensity_weights(buffer, policy)
+    for output in outputs:
+        assert not output.requires_grad and output.grad_fn is None
+    beta = outputs[0]
+    assert beta.shape == (N,) and float(beta.min()) == 0 and float(beta.max()) == 1
+
+
+def edge_cases():
+    g = torch.Generator().manual_seed(1)
+    uniform = lambda lo, hi: lo + (hi - lo) * torch.rand(N, DIM, generator=g)
+    return {
+        "constant-same": (torch.full((N, DIM), 0.3), torch.full((N, DIM), 0.3)),
+        "constant-different": (torch.full((N, DIM), 0.3), torch.full((N, DIM), -0.7)),
+        "zeros": (torch.zeros(N, DIM), torch.zeros(N, DIM)),
+        "duplicated": (torch.randn(1, DIM, generator=g).expand(N, -1).clone(), torch.randn(N, DIM, generator=g)),
+        "separable": (uniform(-1.0, -0.5), uniform(0.5, 1.0)),
+        "at-the-bounds": (-torch.ones(N, DIM), torch.ones(N, DIM)),
+        "far-apart": (uniform(-2.0, -1.9), uniform(1.9, 2.0)),
+        "one-sample": (torch.randn(1, DIM, generator=g), torch.randn(1, DIM, generator=g)),
+    }
+
+
+@pytest.mark.parametrize("case", list(edge_cases()))
+def test_degenerate_actions_give_finite_weights(ddpgpp, case):
+    """Constant, duplicated and perfectly separable actions: finite accuracy, beta~ in [0, 1] and a
+    finite positive mean beta, and separable sets are told apart."""
+    buffer, policy = edge_cases()[case]
+    beta, accuracy, beta_mean = ddpgpp.propensity_weights(buffer, policy)
+    assert torch.isfinite(beta).all() and ((beta >= 0) & (beta <= 1)).all()
+    assert 0 <= float(accuracy) <= 1 and math.isfinite(float(beta_mean)) and float(beta_mean) > 0
+    if case in ("separable", "at-the-bounds", "far-apart", "constant-different"):
+        assert float(accuracy) == 1
+
+
+class OpRecorder(TorchFunctionMode):
+    """The names of the torch functions and Tensor methods called inside the block."""
+
+    def __init__(self):
+        super().__init__()
+        self.names = []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        self.names.append(getattr(func, "__name__", str(func)))
+        return func(*args, **(kwargs or {}))
+
+
+def recorded_ops(ddpgpp, buffer, policy, steps):
+    with OpRecorder() as recorder:
+        ddpgpp.propensity_weights(buffer, policy, steps=steps)
+    return recorder.names
+
+
+@pytest.mark.parametrize("steps", [1, 4, 8])
+def test_fit_is_a_fixed_number_of_newton_steps_without_host_syncs(ddpgpp, shifted, steps):
+    """Counted, not timed: `steps` linear solves, none of the calls reads values back to the host, and
+    the same sequence of operations whatever the data or the batch size (no data-dependent iteration)."""
+    buffer, policy, _ = shifted
+    runs = [recorded_ops(ddpgpp, b, p, steps) for b, p in
+            [(buffer, policy), (buffer, buffer.clone()), (buffer - 3, policy + 3), (buffer[:32], policy[:32])]]
+    assert all(ops == runs[0] for ops in runs)
+    assert sum("solve" in name for name in runs[0]) == steps
+    assert not HOST_SYNCS & set(runs[0])
+
+
+def test_fit_runs_on_the_meta_device(ddpgpp):
+    """Meta tensors hold no values: a host sync or a data-dependent branch would raise here."""
+    beta, accuracy, beta_mean = ddpgpp.propensity_weights(torch.empty(N, DIM, device="meta"),
+                                                          torch.empty(N, DIM, device="meta"))
+    assert beta.shape == (N,) and accuracy.shape == () and beta_mean.shape == ()
