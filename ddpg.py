@@ -503,11 +503,10 @@ def main(argv=None):
         return critic_stats, torch.stack([loss.detach()])
 
     policy = actor
-    if args.compile:
-        compile_start = time.time()
+    if args.compile:  # opt-in; measured no faster on a 2-core CPU after a ~20 s compile (README, Speed)
         update = torch.compile(update, mode="reduce-overhead" if args.cudagraphs else None)
         policy = torch.compile(actor)
-        print(f"--compile: compiling on first use (started {time.time() - compile_start:.1f} s after setup)")
+        print("--compile: the update and the policy compile on their first call (tens of seconds)")
 
     # Stop cleanly on SIGINT / SIGTERM: finish the step, flush the logs, checkpoint; twice: at once
     stop = {"signal": None}
