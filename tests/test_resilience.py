@@ -122,6 +122,24 @@ def test_a_signal_leaves_a_checkpoint_and_a_valid_csv(ddpgpp, tmp_path, sig):
     assert ckpt["step"] >= int(lines[-1].split(",")[0]) > 300
 
 
+def test_a_second_ctrl_c_exits_at_once(ddpgpp, tmp_path, monkeypatch):
+    """Ctrl-C twice: the second one does not wait for the clean stop (no final checkpoint), the csv stays valid."""
+    real_evaluate = ddpgpp.evaluate
+
+    def evaluate_then_two_ctrl_c(*args):
+        result = real_evaluate(*args)
+        os.kill(os.getpid(), signal.SIGINT)  # handled at once: asks for a clean stop
+        os.kill(os.getpid(), signal.SIGINT)  # the second: exit now
+        return result
+
+    monkeypatch.setattr(ddpgpp, "evaluate", evaluate_then_two_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        run(ddpgpp, tmp_path, "r", "--total-timesteps", 2000)
+    assert not (tmp_path / "r" / "model.pt").exists()
+    assert_valid_csv(tmp_path / "r" / "metrics.csv", ddpgpp.COLUMNS)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+
+
 def test_rolling_checkpoint_is_atomic(td3, tmp_path, monkeypatch):
     """A kill while a checkpoint is written leaves the previous one whole and loadable."""
     real_save, calls = torch.save, []
