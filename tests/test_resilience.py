@@ -133,11 +133,12 @@ def test_a_second_ctrl_c_exits_at_once(ddpgpp, tmp_path, monkeypatch):
         return result
 
     monkeypatch.setattr(ddpgpp, "evaluate", evaluate_then_two_ctrl_c)
+    handler_before = signal.getsignal(signal.SIGINT)  # Python's default, or SIG_IGN in a background job
     with pytest.raises(KeyboardInterrupt):
         run(ddpgpp, tmp_path, "r", "--total-timesteps", 2000)
     assert not (tmp_path / "r" / "model.pt").exists()
     assert_valid_csv(tmp_path / "r" / "metrics.csv", ddpgpp.COLUMNS)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert signal.getsignal(signal.SIGINT) == handler_before  # the run restored the caller's handler
 
 
 def test_rolling_checkpoint_is_atomic(td3, tmp_path, monkeypatch):
