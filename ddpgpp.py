@@ -465,7 +465,6 @@ def main(argv=None):
     buffer = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # torch.empty: pages are touched as it fills
     start_step, updates, obs = 0, 0, None
     env.reset(seed=args.seed)
-    eval_env.reset(seed=args.seed + 100)
     if args.resume:
         for name, net in (("actor", actor), ("critic", critic), ("actor_target", actor_target),
                           ("critic_target", critic_target), ("actor_opt", actor_opt), ("critic_opt", critic_opt)):
