@@ -319,9 +319,24 @@ configs = [(name, flags + ["--batch-size", str(batch)], label)
            for batch in (100, 256)
            for name, flags, label in (("ddpg", [], "ddpg.py"), ("td3", [], "td3.py"), ("ddpgpp", [], "ddpgpp.py"),
                                       ("ddpgpp", ["--propensity"], "ddpgpp.py --propensity"))]
+# Each file's floor: the same loop with 8-wide networks at batch 1, so (almost) no matmul work is left
+FILES = ("ddpg", "td3", "ddpgpp")
+configs += [(name, ["--hidden-size", "8", "--batch-size", "1"], f"{name}.py --hidden-size 8 (floor)") for name in FILES]
+random_phase = []  # SPS of the burn-in (env steps and buffer adds, no update), from the floor runs
+
+
+def median_sps(name, flags, out):
+    with open(train(name, flags, starts + steps, out) / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    if flags[-1] == "1":
+        random_phase.extend(float(r["sps"]) for r in rows if int(r["step"]) <= starts)
+    rows = [r for r in rows if int(r["step"]) > starts]
+    return statistics.median(float(r["sps"]) for r in rows[1:] or rows)
+
+
 with tempfile.TemporaryDirectory() as out:
     peak_before = matmul_gflops()
-    rows = []
+    flops = {}
     for name, flags, label in configs:
         # FLOPs of one step after learning starts: the difference of two short runs, per extra step
         counts = []
@@ -329,21 +344,35 @@ with tempfile.TemporaryDirectory() as out:
             with FlopCounterMode(display=False) as counter:
                 train(name, flags, total, out)
             counts.append(counter.get_total_flops())
-        flops = (counts[1] - counts[0]) / 20
-        sps = []
-        for _ in range(runs):
-            with open(train(name, flags, starts + steps, out) / "metrics.csv") as f:
-                rows_ = [r for r in csv.DictReader(f) if int(r["step"]) > starts]
-            sps.append(statistics.median(float(r["sps"]) for r in rows_[1:] or rows_))
-        rows.append((label, flags[-1], statistics.median(sps), min(sps), max(sps), flops))
+        flops[label, flags[-1]] = (counts[1] - counts[0]) / 20
+    # Round-robin over the configurations, so the machine's drift reaches all of them alike
+    sps = {key: [] for key in flops}
+    for _ in range(runs):
+        for name, flags, label in configs:
+            sps[label, flags[-1]].append(median_sps(name, flags, out))
     peak = (peak_before + matmul_gflops()) / 2
 print(f"\n{env}, {runs} runs of {steps} steps after {starts} random ones, torch {torch.__version__}, "
       f"{torch.get_num_threads()} threads; fp32 256x256x256 matmul: {peak:.0f} GFLOP/s (mean of start and end)\n")
 print("| file | batch | SPS (median) | min-max | MFLOP / step | GFLOP/s | % of fp32 matmul |")
 print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
-for label, batch, sps, lo, hi, flops in rows:
-    print(f"| {label} | {batch} | {sps:.0f} | {lo:.0f}-{hi:.0f} | {flops / 1e6:.0f} | {sps * flops / 1e9:.0f} | "
-          f"{100 * sps * flops / 1e9 / peak:.0f} % |")
+for (label, batch), values in sps.items():
+    rate = statistics.median(values) * flops[label, batch] / 1e9
+    print(f"| {label} | {batch} | {statistics.median(values):.0f} | {min(values):.0f}-{max(values):.0f} | "
+          f"{flops[label, batch] / 1e6:.0f} | {rate:.0f} | {100 * rate / peak:.0f} % |")
+# Where a step's time goes: env and buffer alone (the burn-in), each file's floor, the matmul-sized rest
+env_time = 1 / statistics.median(random_phase)
+floors = {f"{name}.py": statistics.median(1 / v for v in sps[f"{name}.py --hidden-size 8 (floor)", "1"]) for name in FILES}
+print(f"\nenv step and buffer add alone (burn-in, no update): {1e3 * env_time:.2f} ms a step; each file's floor "
+      "(8-wide networks, batch 1): " + ", ".join(f"{label} {1e3 * t:.2f} ms" for label, t in floors.items()))
+for batch in ("100", "256"):
+    cost = sorted(a / b - 1 for a, b in zip(sps["ddpgpp.py", batch], sps["ddpgpp.py --propensity", batch]))
+    print(f"batch {batch}: --propensity adds {100 * statistics.median(cost):.0f} % to ddpgpp.py's step "
+          f"(median of {runs} paired rounds, {100 * cost[0]:.0f} to {100 * cost[-1]:.0f} %)")
+    for label in ("ddpg.py", "td3.py", "ddpgpp.py"):
+        step = statistics.median(1 / v for v in sps[label, batch])
+        rate = flops[label, batch] / (step - floors[label]) / 1e9
+        print(f"  {label} {1e3 * step:.2f} ms a step: {1e3 * (step - floors[label]):.2f} ms above its floor for "
+              f"{flops[label, batch] / 1e6:.0f} MFLOP, {rate:.0f} GFLOP/s, {100 * rate / peak:.0f} % of fp32 matmul")
 EOF
 }
 
