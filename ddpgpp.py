@@ -241,24 +241,26 @@ def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=4):
     `steps` Newton steps from w = 0 (mean log-loss + l2 |w|^2, intercept not penalised); then
     beta = P(z=-1|u) / P(z=+1|u) = exp(-(w.u + b)) at each buffer action, min-max normalised over
     the batch. Returns (beta~, classifier accuracy, mean raw beta), all without gradient."""
-    buffer_actions, policy_actions = buffer_actions.detach(), policy_actions.detach()
     n, dim = buffer_actions.shape
-    x = torch.cat([torch.cat([buffer_actions, policy_actions]), buffer_actions.new_ones(2 * n, 1)], 1)
-    z = torch.cat([buffer_actions.new_ones(n), buffer_actions.new_zeros(n)])  # 1: buffer, 0: actor
-    penalty = torch.cat([buffer_actions.new_full((dim,), 2 * l2), buffer_actions.new_full((1,), 1e-6)])
-    w, ridge = buffer_actions.new_zeros(dim + 1), torch.diag(penalty)
+    x = nn.functional.pad(torch.cat([buffer_actions, policy_actions]).detach(), (0, 1), value=1.0)  # [u, 1]
+    z = x.new_zeros(2 * n)
+    z[:n] = 1  # 1: buffer, 0: actor
+    penalty = x.new_full((dim + 1,), 2 * l2)
+    penalty[-1] = 1e-6
+    w, ridge, x_mean = x.new_zeros(dim + 1), torch.diag(penalty), x / (2 * n)
     for _ in range(steps):  # Newton (IRLS): w <- w - H^-1 g
         p = torch.sigmoid(x @ w)
-        grad = x.T @ (p - z) / (2 * n) + penalty * w
-        hess = (x.T * (p * (1 - p) / (2 * n))) @ x + ridge
+        grad = torch.addmv(penalty * w, x_mean.T, p - z)
+        hess = torch.addmm(ridge, x_mean.T * (p * (1 - p)), x)
         w = w - torch.linalg.solve_ex(hess, grad).result
     logits = x @ w
     accuracy = ((logits > 0) == (z > 0)).float().mean()
     logit = logits[:n]
     # min-max normalisation is scale invariant: exp(min l - l) = beta / max beta never overflows
     ratio = torch.exp(logit.min() - logit)
-    spread = 1 - ratio.min()
-    beta_tilde = torch.where(spread > 1e-6, (ratio - ratio.min()) / spread.clamp(min=1e-6), torch.ones_like(ratio))
+    lowest = ratio.min()
+    spread = 1 - lowest
+    beta_tilde = torch.where(spread > 1e-6, (ratio - lowest) / spread.clamp(min=1e-6), torch.ones_like(ratio))
     beta_mean = torch.exp((-logit).clamp(max=80)).mean()
     return beta_tilde, accuracy, beta_mean
 
