@@ -247,11 +247,11 @@ def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=4):
     z[:n] = 1  # 1: buffer, 0: actor
     penalty = x.new_full((dim + 1,), 2 * l2)
     penalty[-1] = 1e-6
-    w, ridge, x_mean = x.new_zeros(dim + 1), torch.diag(penalty), x / (2 * n)
+    w, ridge, xt = x.new_zeros(dim + 1), torch.diag(penalty), x.T / (2 * n)
     for _ in range(steps):  # Newton (IRLS): w <- w - H^-1 g
         p = torch.sigmoid(x @ w)
-        grad = torch.addmv(penalty * w, x_mean.T, p - z)
-        hess = torch.addmm(ridge, x_mean.T * (p * (1 - p)), x)
+        grad = torch.addmv(penalty * w, xt, p - z)  # (1/2n) X^T (p - z) + 2 l2 w
+        hess = torch.addmm(ridge, xt * (p * (1 - p)), x)  # (1/2n) X^T diag(p (1-p)) X + 2 l2 I
         w = w - torch.linalg.solve_ex(hess, grad).result
     logits = x @ w
     accuracy = ((logits > 0) == (z > 0)).float().mean()
