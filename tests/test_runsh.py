@@ -224,3 +224,21 @@ def test_bash_syntax_and_shellcheck():
     if shutil.which("shellcheck"):
         result = subprocess.run(["shellcheck", str(RUN_SH)], capture_output=True, text=True)
         assert result.returncode == 0, result.stdout
+
+
+def test_bench_prints_every_configuration_and_the_breakdown():
+    """A functional check of `run.sh bench` at a tiny budget on Pendulum (its numbers mean nothing here)."""
+    result = subprocess.run(["bash", str(RUN_SH), "bench", "--env", "Pendulum-v1", "--runs", "2", "--steps", "40",
+                             "--learning-starts", "20"], capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = [line.split("|")[1:-1] for line in result.stdout.splitlines() if line.startswith("| ") and ".py" in line]
+    labels = [(cells[0].strip(), cells[1].strip()) for cells in rows]
+    expected = [(f"{name}.py{flag}", batch) for batch in ("100", "256") for name, flag in
+                (("ddpg", ""), ("td3", ""), ("ddpgpp", ""), ("ddpgpp", " --propensity"))]
+    assert labels == expected + [(f"{name}.py --hidden-size 8 (floor)", "1") for name in ("ddpg", "td3", "ddpgpp")]
+    for cells in rows[:8]:
+        assert float(cells[2]) > 0 and float(cells[4]) > 0  # SPS and MFLOP per step
+    assert "fp32 256x256x256 matmul" in result.stdout and "each file's floor" in result.stdout
+    for batch in ("100", "256"):
+        assert f"batch {batch}: --propensity adds" in result.stdout
+    assert result.stdout.count("above its floor") == 6
