@@ -25,8 +25,9 @@ Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
   test        the test suite: python -m pytest -n 2 -q [pytest args]
   bench       speed: SPS after learning starts of each file at batch 100 and 256 on Hopper-v4 (median
-              of 5 runs), FLOPs per step and the fp32 matmul roofline; options --env --runs --steps,
-              and -- FLAGS for every run (e.g. -- --device cuda --compile)
+              of 5 runs, round-robin), FLOPs per step, the fp32 matmul roofline, each file's floor
+              (8-wide networks, batch 1) and the propensity classifier's paired cost; options --env
+              --runs --steps, and -- FLAGS for every run (e.g. -- --device cuda --compile)
 
 The paper's per-env settings (Appendix A): learning starts 10000 for HalfCheetah and Ant, else
 1000; learning rate 1e-4 for Humanoid (else each file's default); 3M steps for Hopper, 10M for the
@@ -328,7 +329,7 @@ random_phase = []  # SPS of the burn-in (env steps and buffer adds, no update), 
 def median_sps(name, flags, out):
     with open(train(name, flags, starts + steps, out) / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    if flags[-1] == "1":
+    if "--hidden-size" in flags:
         random_phase.extend(float(r["sps"]) for r in rows if int(r["step"]) <= starts)
     rows = [r for r in rows if int(r["step"]) > starts]
     return statistics.median(float(r["sps"]) for r in rows[1:] or rows)
