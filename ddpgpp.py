@@ -237,9 +237,9 @@ class ReplayBuffer:
 # Algorithm 1, step 4: propensity beta~ of each buffer action under the current actor
 # ---------------------------------------------------------------------------------------------
 def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=4):
-    """Fit an L2-regularised logistic classifier, buffer actions z = +1, actor actions z = -1, with
+    """Fit an L2-regularised logistic classifier, buffer actions z = 1, actor actions z = 0, with
     `steps` Newton steps from w = 0 (mean log-loss + l2 |w|^2, intercept not penalised); then
-    beta = P(z=-1|u) / P(z=+1|u) = exp(-(w.u + b)) at each buffer action, min-max normalised over
+    beta = P(z=0|u) / P(z=1|u) = exp(-(w.u + b)) at each buffer action, min-max normalised over
     the batch. Returns (beta~, classifier accuracy, mean raw beta), all without gradient."""
     n, dim = buffer_actions.shape
     x = nn.functional.pad(torch.cat([buffer_actions, policy_actions]).detach(), (0, 1), value=1.0)  # [u, 1]
