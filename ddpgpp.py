@@ -8,14 +8,18 @@ action, with no target noise; the actor updated at every step, with no delay, to
 beta~(x) min(Q1, Q2); with --propensity, beta~ comes from a logistic classifier that tells the
 buffer's actions from the actor's (Algorithm 1, step 4).
 Defaults are the DDPG++ paper's Appendix A; gamma, tau and the buffer size are TD3's.
+Every network has a leading seed axis: --num-seeds K trains K independent seeds in lockstep, one
+batched matmul per layer for all of them; no gradient, Adam state or statistic mixes between seeds.
 """
 import argparse
+import copy
 import dataclasses
 import hashlib
+import importlib.util
 import json
 import math
 import os
-import random
+import re
 import signal
 import subprocess
 import sys
@@ -35,44 +39,46 @@ ALGO = "ddpgpp"
 # ---------------------------------------------------------------------------------------------
 # Flags
 # ---------------------------------------------------------------------------------------------
-def flag(default, help):
-    return field(default=default, metadata={"help": help})
+def flag(default, help, domain=None):
+    """A flag's default, help text and domain: an interval whose ends are numbers, inf or other flags."""
+    return field(default=default, metadata={"help": help, "domain": domain})
 
 
 @dataclass
 class Args:
     env: str = flag("Hopper-v4", "gymnasium env id with a bounded Box action space (also --env-id)")
-    seed: int = flag(1, "seed of python, numpy, torch, the envs and their action spaces")
-    total_timesteps: int = flag(1_000_000, "environment steps to train for")
-    learning_starts: int = flag(1000, "steps of uniform random actions before the first update (burn-in)")
-    batch_size: int = flag(100, "minibatch size")
-    buffer_size: int = flag(1_000_000, "replay buffer capacity in transitions")
-    learning_rate: float = flag(3e-4, "Adam learning rate of the actor and the critics")
-    gamma: float = flag(0.99, "discount factor")
-    tau: float = flag(0.005, "Polyak step of the targets towards the online networks")
-    hidden_size: int = flag(256, "width of both hidden layers of every network")
-    exploration_noise: float = flag(0.2, "std of the Gaussian exploration noise, in units of (high-low)/2")
-    policy_frequency: int = flag(1, "update the actor and all targets on every k-th critic update")
-    policy_noise: float = flag(0.0, "std of the target policy smoothing noise, in units of (high-low)/2 (0: none)")
-    noise_clip: float = flag(0.5, "clip of the target policy smoothing noise, in units of (high-low)/2")
+    seed: int = flag(1, "seed of the first run: its networks, random streams, envs and action spaces", "[0, inf)")
+    num_seeds: int = flag(1, "train seeds --seed .. --seed+K-1 in lockstep in one process, each its own run folder", "[1, inf)")
+    total_timesteps: int = flag(1_000_000, "environment steps to train for", "[1, inf)")
+    learning_starts: int = flag(1000, "steps of uniform random actions before the first update (burn-in)", "[0, --total-timesteps)")
+    batch_size: int = flag(100, "minibatch size", "[1, --buffer-size]")
+    buffer_size: int = flag(1_000_000, "replay buffer capacity in transitions", "[1, inf)")
+    learning_rate: float = flag(3e-4, "Adam learning rate of the actor and the critics", "(0, inf)")
+    gamma: float = flag(0.99, "discount factor", "[0, 1)")
+    tau: float = flag(0.005, "Polyak step of the targets towards the online networks", "(0, 1]")
+    hidden_size: int = flag(256, "width of both hidden layers of every network", "[1, inf)")
+    exploration_noise: float = flag(0.2, "std of the Gaussian exploration noise, in units of (high-low)/2", "[0, inf)")
+    policy_frequency: int = flag(1, "update the actor and all targets on every k-th critic update", "[1, inf)")
+    policy_noise: float = flag(0.0, "std of the target policy smoothing noise, in units of (high-low)/2 (0: none)", "[0, inf)")
+    noise_clip: float = flag(0.5, "clip of the target policy smoothing noise, in units of (high-low)/2", "[0, inf)")
     actor_min_q: bool = flag(True, "actor maximises min(Q1, Q2); off: Q1 alone, as TD3")
     propensity: bool = flag(False, "weight the actor's objective by the propensity beta~ (Algorithm 1, step 4)")
-    propensity_l2: float = flag(0.005, "L2 penalty c of the propensity classifier (mean loss + c |w|^2)")
-    propensity_steps: int = flag(4, "Newton steps of the propensity classifier on each minibatch")
-    eval_every: int = flag(5000, "steps between deterministic evaluations")
-    eval_episodes: int = flag(10, "episodes of each evaluation, episode i seeded seed + 100 + i")
-    log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines")
-    device: str = flag("auto", "auto, cpu or cuda")
-    threads: int = flag(0, "torch CPU threads (0: torch's default)")
+    propensity_l2: float = flag(0.005, "L2 penalty c of the propensity classifier (mean loss + c |w|^2)", "(0, inf)")
+    propensity_steps: int = flag(4, "Newton steps of the propensity classifier on each minibatch", "[1, inf)")
+    eval_every: int = flag(5000, "steps between deterministic evaluations", "[1, inf)")
+    eval_episodes: int = flag(10, "episodes of each evaluation, episode i seeded seed + 100 + i", "[1, inf)")
+    log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
+    device: str = flag("auto", "auto, cpu, cuda or cuda:N")
+    threads: int = flag(0, "torch CPU threads (0: torch's default)", "[0, 1024]")
     torch_deterministic: bool = flag(False, "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
     output_dir: str = flag("runs", "folder that holds the run folders")
-    run_name: str = flag("", "name of this run's folder (default: env__algo__seed__time)")
+    run_name: str = flag("", "name of each run folder, {seed} filled in (default: env__algo__{seed}__time)")
     exp_name: str = flag("", "experiment this run belongs to, for grouping in plots (default: the algorithm)")
     save_model: bool = flag(True, "write model.pt at the end of the run and when stopped")
-    checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: only at the end)")
-    save_buffer: bool = flag(False, "put the replay buffer into checkpoints, for an exact resume (large)")
-    resume: str = flag("", "continue the run of this checkpoint, appending to its metrics.csv")
-    stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)")
+    checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: only at the end)", "[0, inf)")
+    save_buffer: bool = flag(True, "keep the replay buffer with the checkpoint, each time only the rows added since the last")
+    resume: str = flag("", "continue the run of this model.pt ({seed} in the path: each seed's), appending to its logs")
+    stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)", "[0, --total-timesteps]")
     checkpoint: str = flag("", "model.pt to load for --eval-only")
     eval_only: bool = flag(False, "evaluate --checkpoint and exit")
     capture_video: bool = flag(False, "write an mp4 of one deterministic episode at the end (needs moviepy and a renderer)")
@@ -83,57 +89,81 @@ class Args:
     cudagraphs: bool = flag(False, "with --compile on CUDA, capture the update in CUDA graphs (experimental)")
 
 
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # a mistyped flag: one line, not argparse's whole usage block
+        fail(f"{message} (usage: {self.prog} [flags]; see --help)")
+
+
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = Parser(prog=Path(__file__).name, description=__doc__.split("\n\n")[0],
+                    formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Args):
         names = ["--" + f.name.replace("_", "-")] + (["--env-id"] if f.name == "env" else [])
         if f.type is bool:
             parser.add_argument(*names, action=argparse.BooleanOptionalAction, default=f.default, help=f.metadata["help"])
         else:
-            parser.add_argument(*names, type=f.type, default=f.default, help=f.metadata["help"])
+            domain = f" (in {f.metadata['domain']})" if f.metadata["domain"] else ""
+            parser.add_argument(*names, type=f.type, default=f.default, help=f.metadata["help"] + domain)
     return Args(**vars(parser.parse_args(argv)))
 
 
 def fail(message):
     """Bad input: one line on stderr, exit status 1, no traceback."""
-    raise SystemExit(f"{Path(__file__).name}: error: {message}")
+    raise SystemExit(f"{Path(__file__).name}: error: " + " ".join(str(message).split()))
+
+
+def in_domain(value, domain, args):
+    """Whether value lies in `domain`, e.g. "[0, 1)" or "[1, --buffer-size]" (nan lies in none)."""
+    ends = [float(getattr(args, end[2:].replace("-", "_")) if end.startswith("--") else end) for end in domain[1:-1].split(", ")]
+    return (ends[0] < value if domain[0] == "(" else ends[0] <= value) and (value < ends[1] if domain[-1] == ")" else value <= ends[1])
 
 
 def check_args(args):
-    if args.total_timesteps <= 0: fail(f"--total-timesteps must be positive, got {args.total_timesteps}")
-    if args.batch_size <= 0: fail(f"--batch-size must be positive, got {args.batch_size}")
-    if args.buffer_size <= 0: fail(f"--buffer-size must be positive, got {args.buffer_size}")
-    if not 0 < args.tau <= 1: fail(f"--tau must be in (0, 1], got {args.tau}")
-    if not 0 <= args.gamma < 1: fail(f"--gamma must be in [0, 1), got {args.gamma}")
-    if args.policy_frequency < 1: fail(f"--policy-frequency must be at least 1, got {args.policy_frequency}")
-    if args.eval_every <= 0 or args.eval_episodes <= 0 or args.log_every <= 0:
-        fail("--eval-every, --eval-episodes and --log-every must be positive")
-    if args.device not in ("auto", "cpu", "cuda") and not args.device.startswith("cuda:"):
-        fail(f"--device must be auto, cpu or cuda, got {args.device!r}")
-    if args.device.startswith("cuda") and not torch.cuda.is_available(): fail("--device cuda but CUDA is not available")
-    if args.cudagraphs and not (args.compile and args.device.startswith("cuda")): fail("--cudagraphs needs --compile and --device cuda")
-    if args.eval_only and not args.checkpoint: fail("--eval-only needs --checkpoint PATH")
-    for path in (args.checkpoint, args.resume):
-        if path and not Path(path).is_file(): fail(f"checkpoint {path} does not exist")
-    if not args.eval_only and args.learning_starts >= args.total_timesteps:
-        fail(f"--learning-starts ({args.learning_starts}) must be below --total-timesteps ({args.total_timesteps})")
+    """Every flag against its domain (the intervals in Args) and the combinations that cannot work: the first
+    bad one ends the run with one line, before any folder is made or any step taken."""
+    for f in dataclasses.fields(Args):
+        value, domain = getattr(args, f.name), f.metadata["domain"]
+        if domain and not in_domain(value, domain, args):
+            fail(f"--{f.name.replace('_', '-')} must be in {domain}, got {value!r}")
+    if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", args.device):
+        fail(f"--device must be auto, cpu, cuda or cuda:N, got {args.device!r}")
+    a, last_seed = args, args.seed + args.num_seeds - 1 + 100 + args.eval_episodes - 1  # the largest seed it derives
+    combinations = [  # the flags cannot work together when ...
+        (last_seed >= 2**32, f"--seed {a.seed}: the seeds it derives (up to seed + num-seeds + 100 + eval-episodes) "
+                             "must stay below 2^32, numpy's and gymnasium's limit"),
+        ("/" in a.run_name or a.run_name in (".", ".."), f"--run-name must be a folder name, without /, got {a.run_name!r}"),
+        (a.eval_only and not a.checkpoint, "--eval-only needs --checkpoint PATH"),
+        (a.checkpoint and not a.eval_only, "--checkpoint is read by --eval-only; to continue a run, use --resume PATH"),
+        (a.eval_only and bool(a.resume), "--eval-only and --resume cannot be combined"),
+        (a.eval_only and a.num_seeds > 1, "--eval-only evaluates one checkpoint: use --num-seeds 1"),
+        (a.num_seeds > 1 and a.resume and "{seed}" not in a.resume, "--resume of several seeds needs {seed} in its path"),
+        (a.device.startswith("cuda") and not torch.cuda.is_available(), f"--device {a.device} but CUDA is not available"),
+        (a.device.startswith("cuda:") and torch.cuda.is_available() and int(a.device[5:]) >= torch.cuda.device_count(),
+         f"--device {a.device}: this machine has {torch.cuda.device_count()} CUDA device(s)"),
+        (a.cudagraphs and not (a.compile and a.device.startswith("cuda")), "--cudagraphs needs --compile and --device cuda"),
+    ]
+    for bad, message in combinations:
+        if bad:
+            fail(message)
+    check_paths(args, list(range(args.seed, args.seed + args.num_seeds)))
+    for wanted, name, package in ((a.tensorboard, "--tensorboard", "tensorboard"), (a.track, "--track", "wandb"),
+                                  (a.capture_video, "--capture-video", "moviepy")):
+        if wanted and importlib.util.find_spec(package) is None:
+            fail(f"{name} needs the {package} package: pip install {package}")
 
 
 # ---------------------------------------------------------------------------------------------
-# Environment: one plain env, reset by the loop, so no final -> reset transition is ever stored
+# Environment: one plain env per seed, reset by the loop, so no final -> reset transition is ever stored
 # ---------------------------------------------------------------------------------------------
 def make_env(env_id, seed, render_mode=None):
+    """The env, seeded: its first reset, its action and observation spaces."""
     try:
-        env = gym.make(env_id, render_mode=render_mode)
-    except gym.error.Error as error:
-        try:  # gymnasium-robotics envs (AdroitHandDoor-v1, ...) register on import
-            import gymnasium_robotics
+        if env_id not in gym.registry and importlib.util.find_spec("gymnasium_robotics"):
+            import gymnasium_robotics  # its envs (AdroitHandDoor-v1, ...) register on import
             gym.register_envs(gymnasium_robotics)
-            env = gym.make(env_id, render_mode=render_mode)
-        except ImportError:
-            fail(f"unknown env {env_id!r} ({error}; gymnasium-robotics is not installed)")
-        except gym.error.Error as error:
-            fail(f"unknown env {env_id!r} ({error})")
+        env = gym.make(env_id, render_mode=render_mode)
+    except Exception as error:  # an unknown id, one gymnasium cannot parse, a missing dependency
+        fail(f"unknown env {env_id!r}, or one that cannot be made here ({type(error).__name__}: {error})")
     if isinstance(env.observation_space, gym.spaces.Dict):
         env = gym.wrappers.FlattenObservation(env)
     space = env.action_space
@@ -141,57 +171,104 @@ def make_env(env_id, seed, render_mode=None):
         fail(f"{env_id} has a {type(space).__name__} action space; these algorithms need a Box")
     if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
         fail(f"{env_id} has an unbounded Box action space; these algorithms need finite low and high")
+    env.reset(seed=seed)
     env.action_space.seed(seed)
     env.observation_space.seed(seed)
     return env
 
 
 # ---------------------------------------------------------------------------------------------
-# Networks: the actor mu_theta and the critics Q_phi, 256-256 MLPs (Appendix A)
+# Networks: the actor mu_theta and the critics Q_phi, 256-256 MLPs (Appendix A), each seed's on a
+# leading seed axis, so one batched matmul per layer evaluates every seed
 # ---------------------------------------------------------------------------------------------
-class Actor(nn.Module):
-    """mu_theta(x): a deterministic policy, tanh squashed into [low, high]."""
+def stacked_layers(sizes, rngs, n=None):
+    """The weights and biases of an MLP of `sizes` for each seed (n of them per seed if n is given),
+    stacked on a leading seed axis, each initialised like nn.Linear from its own seed's generator."""
+    weights, biases = nn.ParameterList(), nn.ParameterList()
+    copies = () if n is None else (n,)
+    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+        bound = 1 / math.sqrt(fan_in)
+        uniform = lambda *shape: torch.stack([torch.empty(*copies, *shape, device=g.device).uniform_(-bound, bound, generator=g)
+                                              for g in rngs])
+        weights.append(nn.Parameter(uniform(fan_in, fan_out)))
+        biases.append(nn.Parameter(uniform(1, fan_out)))
+    return weights, biases
 
-    def __init__(self, obs_dim, act_dim, hidden, low, high):
+
+def mlp(weights, biases, h):
+    """h (stack, batch, in) through stacked layers: one batched matmul per layer, ReLU between."""
+    for i, (w, b) in enumerate(zip(weights, biases)):
+        h = torch.baddbmm(b, h, w)
+        if i < len(weights) - 1:
+            h = torch.relu(h)
+    return h
+
+
+class Actor(nn.Module):
+    """mu_theta(x) of each seed: a deterministic policy, tanh squashed into [low, high].
+    (seeds, batch, obs_dim) -> (seeds, batch, act_dim)."""
+
+    def __init__(self, obs_dim, act_dim, hidden, low, high, rngs):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, act_dim), nn.Tanh())
-        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32))
-        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32))
+        self.weights, self.biases = stacked_layers([obs_dim, hidden, hidden, act_dim], rngs)
+        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32, device=rngs[0].device))
+        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32, device=rngs[0].device))
         self.register_buffer("scale", (self.high - self.low) / 2)
 
     def forward(self, obs):
-        return self.low + (self.net(obs) + 1) * self.scale
+        return self.low + (torch.tanh(mlp(self.weights, self.biases, obs)) + 1) * self.scale
 
 
 class Critic(nn.Module):
-    """n independent Q-networks Q_1..Q_n(x, u), each an MLP on [x, u]; their weights are stacked so
-    that one batched matmul per layer evaluates all n. Returns an (n, batch) tensor."""
+    """n independent Q-networks Q_1..Q_n(x, u) per seed, each an MLP on [x, u].
+    (seeds, batch, obs_dim), (seeds, batch, act_dim) -> (seeds, n, batch)."""
 
-    def __init__(self, obs_dim, act_dim, hidden, n):
+    def __init__(self, obs_dim, act_dim, hidden, n, rngs):
         super().__init__()
-        sizes = [obs_dim + act_dim, hidden, hidden, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-            bound = 1 / math.sqrt(fan_in)  # nn.Linear's default initialisation, per critic
-            self.weights.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
-            self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+        self.weights, self.biases = stacked_layers([obs_dim + act_dim, hidden, hidden, 1], rngs, n)
 
     def forward(self, obs, action, first=None):
         """Q_1..Q_n(x, u); first=k evaluates only Q_1..Q_k."""
-        weights, biases = (self.weights, self.biases) if first is None else \
-            ([w[:first] for w in self.weights], [b[:first] for b in self.biases])
-        h = torch.cat([obs, action], -1).expand(len(biases[0]), -1, -1)
-        for i, (w, b) in enumerate(zip(weights, biases)):
-            h = torch.baddbmm(b, h, w)
-            if i < len(self.weights) - 1:
-                h = torch.relu(h)
-        return h.squeeze(-1)
+        weights, biases = ([p[:, :first].flatten(0, 1) for p in params] for params in (self.weights, self.biases))
+        seeds, n = self.weights[0].shape[:2]
+        n = n if first is None else first
+        h = torch.cat([obs, action], -1)
+        h = h[:, None].expand(-1, n, -1, -1).reshape(seeds * n, *h.shape[1:])
+        return mlp(weights, biases, h).view(seeds, n, -1)
+
+
+class Agent(NamedTuple):
+    """Algorithm 1's networks: the actor, the critics, their targets, and their optimizers."""
+    actor: Actor
+    critic: Critic
+    actor_target: Actor
+    critic_target: Critic
+    actor_opt: torch.optim.Optimizer
+    critic_opt: torch.optim.Optimizer
+
+
+def make_agent(args, obs_dim, act_dim, low, high, rngs):
+    """Initialise the actor mu_theta, the critics Q_phi1, Q_phi2 and their targets (copies), and Adam for each."""
+    actor = Actor(obs_dim, act_dim, args.hidden_size, low, high, rngs)
+    critic = Critic(obs_dim, act_dim, args.hidden_size, 2, rngs)
+    actor_target, critic_target = (copy_frozen(net) for net in (actor, critic))
+    fused = {"fused": True} if rngs[0].device.type in ("cpu", "cuda") else {"foreach": True}
+    return Agent(actor, critic, actor_target, critic_target, torch.optim.Adam(actor.parameters(), lr=args.learning_rate, **fused),
+                 torch.optim.Adam(critic.parameters(), lr=args.learning_rate, **fused))
+
+
+def copy_frozen(net):
+    """A target network: a copy of `net` that autograd never touches."""
+    return copy.deepcopy(net).requires_grad_(False)
+
+
+def randn(rngs, *shape):
+    """A standard normal draw of `shape` for each seed from its own generator: (seeds, *shape)."""
+    return torch.stack([torch.randn(shape, generator=g, device=g.device) for g in rngs])
 
 
 # ---------------------------------------------------------------------------------------------
-# Replay buffer D: preallocated on the training device, sampled with one gather
+# Replay buffer D of each seed: preallocated on the training device, sampled with one gather
 # ---------------------------------------------------------------------------------------------
 class Batch(NamedTuple):
     obs: torch.Tensor
@@ -202,89 +279,86 @@ class Batch(NamedTuple):
 
 
 class ReplayBuffer:
-    """The last `capacity` transitions (x, u, r, d, x'), one row each; d marks termination only."""
+    """The last `capacity` transitions (x, u, r, d, x') of each seed, one row each; d marks termination
+    only. The seeds add in lockstep: transition t of every seed sits in row t % capacity."""
 
-    def __init__(self, capacity, obs_dim, act_dim, device):
+    def __init__(self, seeds, capacity, obs_dim, act_dim, device):
         self.capacity, self.obs_dim, self.act_dim = capacity, obs_dim, act_dim
-        self.data = torch.empty((capacity, 2 * obs_dim + act_dim + 2), dtype=torch.float32, device=device)
-        self.ptr = self.size = 0
+        self.data = torch.empty((seeds, capacity, 2 * obs_dim + act_dim + 2), dtype=torch.float32, device=device)
+        self.seed_index = torch.arange(seeds, device=device)[:, None]
+        self.added = 0  # transitions added per seed, ever
+
+    @property
+    def size(self):
+        return min(self.added, self.capacity)
 
     def add(self, obs, action, reward, terminated, next_obs):
-        row = np.concatenate([obs, action, [reward, terminated], next_obs]).astype(np.float32)
-        self.data[self.ptr] = torch.from_numpy(row)
-        self.ptr = (self.ptr + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        """One transition of each seed: arrays with a leading seed axis."""
+        rows = np.concatenate([obs, action, np.stack([reward, terminated], 1), next_obs], 1).astype(np.float32)
+        self.data[:, self.added % self.capacity] = torch.from_numpy(rows).to(self.data.device)
+        self.added += 1
 
-    def sample(self, batch_size):
-        rows = self.data[torch.randint(self.size, (batch_size,), device=self.data.device)]
+    def sample(self, batch_size, rngs):
+        """A minibatch of each seed's own transitions, its indices drawn from its own generator."""
+        index = torch.stack([torch.randint(self.size, (batch_size,), generator=g, device=g.device) for g in rngs])
+        rows = self.data[self.seed_index, index]
         o, a = self.obs_dim, self.act_dim
-        return Batch(rows[:, :o], rows[:, o:o + a], rows[:, o + a], rows[:, o + a + 1], rows[:, o + a + 2:])
-
-    def state_dict(self):
-        return {"data": self.data[:self.size].cpu(), "ptr": self.ptr, "capacity": self.capacity}
-
-    def load_state_dict(self, state):
-        """The saved rows as they were; under another capacity, the newest ones, oldest first."""
-        data, self.ptr = state["data"], state["ptr"]
-        if state["capacity"] != self.capacity:
-            data = torch.cat([data[self.ptr:], data[:self.ptr]])[-self.capacity:]
-            self.ptr = len(data) % self.capacity
-        self.size = len(data)
-        self.data[:self.size] = data.to(self.data.device)
+        return Batch(rows[..., :o], rows[..., o:o + a], rows[..., o + a], rows[..., o + a + 1], rows[..., o + a + 2:])
 
 
 # ---------------------------------------------------------------------------------------------
 # Algorithm 1, step 4: propensity beta~ of each buffer action under the current actor
 # ---------------------------------------------------------------------------------------------
 def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=4):
-    """Fit an L2-regularised logistic classifier, buffer actions z = 1, actor actions z = 0, with
-    `steps` Newton steps from w = 0 (mean log-loss + l2 |w|^2, intercept not penalised); then
-    beta = P(z=0|u) / P(z=1|u) = exp(-(w.u + b)) at each buffer action, min-max normalised over
-    the batch. Returns (beta~, classifier accuracy, mean raw beta), all without gradient."""
-    n, dim = buffer_actions.shape
-    x = nn.functional.pad(torch.cat([buffer_actions, policy_actions]).detach(), (0, 1), value=1.0)  # [u, 1]
-    z = x.new_zeros(2 * n)
+    """Fit an L2-regularised logistic classifier per seed, buffer actions z = 1, actor actions z = 0, by `steps`
+    Newton steps from w = 0 (mean log-loss + l2 |w|^2, intercept not penalised); then beta = P(z=0|u) / P(z=1|u)
+    = exp(-(w.u + b)) at each buffer action, min-max normalised over the seed's batch. Actions (seeds, batch,
+    dim); returns beta~ (seeds, batch), accuracy and mean raw beta (seeds,), all without gradient."""
+    n, dim = buffer_actions.shape[-2:]
+    x = nn.functional.pad(torch.cat([buffer_actions, policy_actions], -2).detach(), (0, 1), value=1.0)  # [u, 1]
+    z = x.new_zeros(2 * n, 1)
     z[:n] = 1  # 1: buffer, 0: actor
-    penalty = x.new_full((dim + 1,), 2 * l2)
+    penalty = x.new_full((dim + 1, 1), 2 * l2)
     penalty[-1] = 1e-6
-    w, ridge, xt = x.new_zeros(dim + 1), torch.diag(penalty), x.T / (2 * n)
+    w, ridge, xt = x.new_zeros(*x.shape[:-2], dim + 1, 1), torch.diag(penalty[:, 0]), x.mT / (2 * n)
     for _ in range(steps):  # Newton (IRLS): w <- w - H^-1 g
         p = torch.sigmoid(x @ w)
-        grad = torch.addmv(penalty * w, xt, p - z)  # (1/2n) X^T (p - z) + 2 l2 w
-        hess = torch.addmm(ridge, xt * (p * (1 - p)), x)  # (1/2n) X^T diag(p (1-p)) X + 2 l2 I
+        grad = xt @ (p - z) + penalty * w  # (1/2n) X^T (p - z) + 2 l2 w
+        hess = (xt * (p * (1 - p)).mT) @ x + ridge  # (1/2n) X^T diag(p (1-p)) X + 2 l2 I
         w = w - torch.linalg.solve_ex(hess, grad).result
-    logits = x @ w
-    accuracy = ((logits > 0) == (z > 0)).float().mean()
-    logit = logits[:n]
+    logits = (x @ w)[..., 0]
+    accuracy = ((logits > 0) == (z[:, 0] > 0)).float().mean(-1)
+    logit = logits[..., :n]
     # min-max normalisation is scale invariant: exp(min l - l) = beta / max beta never overflows
-    ratio = torch.exp(logit.min() - logit)
-    lowest = ratio.min()
+    ratio = torch.exp(logit.min(-1, keepdim=True).values - logit)
+    lowest = ratio.min(-1, keepdim=True).values
     spread = 1 - lowest
     beta_tilde = torch.where(spread > 1e-6, (ratio - lowest) / spread.clamp(min=1e-6), torch.ones_like(ratio))
-    beta_mean = torch.exp((-logit).clamp(max=80)).mean()
+    beta_mean = torch.exp((-logit).clamp(max=80)).mean(-1)
     return beta_tilde, accuracy, beta_mean
 
 
 # ---------------------------------------------------------------------------------------------
-# Algorithm 1, steps 2, 5 and 6: target, actor objective, target update
+# Algorithm 1, steps 2-6: target, actor objective, target update, and the update they make up
 # ---------------------------------------------------------------------------------------------
-def td_target(batch, actor_target, critic_target, gamma, policy_noise=0.0, noise_clip=0.5):
-    """Step 2: y = r + gamma (1 - d) min(Q1'(x', u'), Q2'(x', u')) at u' = mu'(x'), plus clipped noise where
-    policy_noise > 0 (target policy smoothing). d is termination only: a time-limit truncation bootstraps."""
+def td_target(batch, actor_target, critic_target, gamma, policy_noise=0.0, noise_clip=0.5, rngs=None):
+    """Step 2: y = r + gamma (1 - d) min(Q1'(x', u'), Q2'(x', u')) at u' = mu'(x'), plus clipped noise from each
+    seed's generator where policy_noise > 0 (target policy smoothing). d is termination only: a time-limit
+    truncation bootstraps. (seeds, batch)."""
     with torch.no_grad():
         next_action = actor_target(batch.next_obs)
         if policy_noise > 0:  # target policy smoothing (TD3)
-            noise = (torch.randn_like(next_action) * policy_noise).clamp(-noise_clip, noise_clip)
+            noise = (randn(rngs, *next_action.shape[1:]) * policy_noise).clamp(-noise_clip, noise_clip)
             next_action = (next_action + noise * actor_target.scale).clamp(actor_target.low, actor_target.high)
-        q_next = critic_target(batch.next_obs, next_action).min(0).values
+        q_next = critic_target(batch.next_obs, next_action).min(1).values
         return batch.rewards + gamma * (1 - batch.dones) * q_next
 
 
 def actor_loss(obs, action, critic, beta_tilde=None, min_q=True):
-    """Step 5: minus the batch mean of beta~(x) min(Q1(x, mu(x)), Q2(x, mu(x))) (Q1 alone without min_q);
-    beta~ = 1 without propensity."""
-    q = critic(obs, action).min(0).values if min_q else critic(obs, action, first=1)[0]
-    return -(q if beta_tilde is None else beta_tilde * q).mean()
+    """Step 5: minus the batch mean of beta~(x) min(Q1(x, mu(x)), Q2(x, mu(x))) (Q1 alone without min_q), for
+    each seed; beta~ = 1 without propensity."""
+    q = critic(obs, action).min(1).values if min_q else critic(obs, action, first=1)[:, 0]
+    return -(q if beta_tilde is None else beta_tilde * q).mean(-1)
 
 
 @torch.no_grad()  # else each in-place step is recorded by autograd, and the graph grows without end
@@ -293,79 +367,547 @@ def soft_update(target, online, tau):
     torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
 
 
+def update(agent, batch, update_actor, args, rngs):
+    """Algorithm 1, steps 2-6, on one minibatch of each seed. Each seed's losses are summed into one
+    backward pass; as no seed's parameters enter another's loss, no gradient or Adam state mixes.
+    Returns per-seed statistics as device tensors only (no host sync)."""
+    actor, critic, actor_target, critic_target, actor_opt, critic_opt = agent
+    # Step 2: the target y
+    y = td_target(batch, actor_target, critic_target, args.gamma, args.policy_noise, args.noise_clip, rngs)
+    # Step 3: both critics regress y, (1/|B|) sum (y - Q_i(x, u))^2 each
+    q = critic(batch.obs, batch.actions)
+    critic_loss = ((q - y[:, None]) ** 2).mean(2).sum(1)
+    critic_opt.zero_grad(set_to_none=True)
+    critic_loss.sum().backward()
+    critic_opt.step()
+    critic_stats = torch.stack([critic_loss.detach(), q.detach().mean((1, 2))], 1)
+    if not update_actor:
+        return critic_stats, None
+    action = actor(batch.obs)
+    # Step 4: propensity beta~ of the buffer's actions under the current actor (1 without --propensity)
+    beta_tilde, stats = None, []
+    if args.propensity:
+        beta_tilde, accuracy, beta_mean = propensity_weights(batch.actions / actor.scale, action / actor.scale,
+                                                             args.propensity_l2, args.propensity_steps)
+        ess = beta_tilde.sum(-1) ** 2 / (beta_tilde.shape[-1] * (beta_tilde ** 2).sum(-1))
+        stats = [accuracy, beta_mean, beta_tilde.mean(-1), ess]
+    # Step 5: the actor ascends beta~ min(Q1, Q2) at its own action
+    loss = actor_loss(batch.obs, action, critic, beta_tilde, args.actor_min_q)
+    actor_opt.zero_grad(set_to_none=True)
+    loss.sum().backward(inputs=list(actor.parameters()))
+    actor_opt.step()
+    # Step 6: Polyak averaging of all targets
+    soft_update(critic_target, critic, args.tau)
+    soft_update(actor_target, actor, args.tau)
+    return critic_stats, torch.stack([loss.detach()] + stats, 1)
+
+
 # ---------------------------------------------------------------------------------------------
-# Evaluation: deterministic episodes on a separate env, reseeded at every evaluation
+# Acting and evaluation: deterministic episodes on a separate env per seed, reseeded every time
 # ---------------------------------------------------------------------------------------------
 @torch.no_grad()
-def act(actor, obs, noise=0.0):
-    """mu(x) + N(0, (noise * scale)^2), clipped to [low, high]; noise=0 is the deterministic policy."""
-    action = actor(torch.as_tensor(obs, dtype=torch.float32, device=actor.low.device))
+def act(actor, obs, noise=0.0, rngs=None):
+    """mu(x) + N(0, (noise * scale)^2) for each seed, the noise from its own generator, clipped to [low, high];
+    noise=0 is the deterministic policy. obs (seeds, obs_dim) -> actions (seeds, act_dim), as numpy."""
+    action = actor(torch.as_tensor(obs, dtype=torch.float32, device=actor.low.device)[:, None])[:, 0]
     if noise > 0:
-        action = (action + torch.randn_like(action) * noise * actor.scale).clamp(actor.low, actor.high)
+        action = (action + randn(rngs, action.shape[-1]) * noise * actor.scale).clamp(actor.low, actor.high)
     return action.cpu().numpy()
 
 
-def evaluate(actor, env, seed, episodes):
-    """Mean and std of the return of `episodes` noiseless episodes, and the success rate where the
-    env's info has "success" (an episode succeeds when its last step does), else nan."""
-    returns, successes = [], []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + 100 + i)
-        done, episode_return, info = False, 0.0, {}
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(act(actor, obs))
-            episode_return += float(reward)
-            done = terminated or truncated
-        returns.append(episode_return)
-        if "success" in info:
-            successes.append(float(info["success"]))
-    return float(np.mean(returns)), float(np.std(returns)), float(np.mean(successes)) if successes else math.nan
-
-
-def record_video(actor, env_id, seed, folder):
-    """One deterministic episode as an mp4 in `folder`; says why not where it cannot."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
-        from gymnasium.utils.save_video import save_video
-        env = make_env(env_id, seed, render_mode="rgb_array_list")
-        obs, _ = env.reset(seed=seed + 100)
-        done = False
-        while not done:
-            obs, _, terminated, truncated, _ = env.step(act(actor, obs))
-            done = terminated or truncated
-        save_video(env.render(), str(folder), fps=env.metadata.get("render_fps", 30), name_prefix="eval")
-        print(f"video written to {folder}")
-    except Exception as error:  # no moviepy, or no EGL/OSMesa renderer on this machine
-        print(f"no video: {type(error).__name__}: {error} (needs moviepy and MUJOCO_GL=egl or osmesa)")
+def evaluate(actor, envs, seeds, episodes, alive=None):
+    """(mean, std, success rate) of the returns of `episodes` noiseless episodes of each seed's actor on its
+    own env, episode i seeded seed + 100 + i; the success rate where the env's info has "success" (an
+    episode succeeds when its last step does), else nan. The seeds step in lockstep, one forward for all."""
+    alive = alive or [True] * len(envs)
+    returns, successes, current = [[] for _ in envs], [[] for _ in envs], np.zeros(len(envs))
+    obs = np.stack([env.reset(seed=seed + 100)[0] for env, seed in zip(envs, seeds)])
+    while any(len(r) < episodes for r, on in zip(returns, alive) if on):
+        actions = act(actor, obs)
+        for k, env in enumerate(envs):
+            if not alive[k] or len(returns[k]) == episodes:
+                continue
+            obs[k], reward, terminated, truncated, info = env.step(actions[k])
+            current[k] += float(reward)
+            if terminated or truncated:
+                returns[k].append(current[k])
+                successes[k] += [float(info["success"])] if "success" in info else []
+                current[k] = 0.0
+                if len(returns[k]) < episodes:
+                    obs[k] = env.reset(seed=seeds[k] + 100 + len(returns[k]))[0]
+    return [(float(np.mean(r)), float(np.std(r)), float(np.mean(s)) if s else math.nan) if r else (math.nan,) * 3
+            for r, s in zip(returns, successes)]
 
 
 # ---------------------------------------------------------------------------------------------
-# Checkpoints and logging
+# Training loop
 # ---------------------------------------------------------------------------------------------
+def main(argv=None):
+    args = parse_args(argv)
+    check_args(args)
+    args.exp_name = args.exp_name or ALGO
+    seeds = list(range(args.seed, args.seed + args.num_seeds))
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if args.device == "auto" else args.device)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    if args.torch_deterministic:  # (imports torch's compiler stack, about 3 s, so only when asked)
+        torch.use_deterministic_algorithms(True)
+    torch.set_flush_denormal(True)  # Adam's moments of dead ReLU units decay into denormals, slow on CPUs
+
+    envs = [make_env(args.env, seed) for seed in seeds]
+    eval_envs = [make_env(args.env, seed + 100) for seed in seeds]
+    obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
+    rngs = [torch.Generator(device).manual_seed(seed) for seed in seeds]  # each seed's own random stream
+    try:  # sizes too large for this machine are bad input too
+        agent = make_agent(args, obs_dim, act_dim, envs[0].action_space.low, envs[0].action_space.high, rngs)
+        buffer = ReplayBuffer(len(seeds), args.buffer_size, obs_dim, act_dim, device)  # its pages are touched as it fills
+    except (RuntimeError, MemoryError) as error:
+        fail(f"cannot allocate the networks and the replay buffer: {error}")
+    if args.eval_only:
+        return evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim)
+    checkpoints = load_checkpoints(args, seeds, obs_dim, act_dim) if args.resume else None
+    runs = Runs(args, seeds, device, checkpoints)  # the run folders, made once every input has been checked
+    start_step, updates, refill = runs.restore(checkpoints, agent, buffer, rngs, envs) if checkpoints else (0, 0, False)
+    update_after = start_step + args.learning_starts if refill else args.learning_starts
+    policy, update_step = agent.actor, update
+    if args.compile:  # opt-in; measured no faster on a 2-core CPU after a ~20 s compile (docs/speed.md)
+        update_step = torch.compile(update, mode="reduce-overhead" if args.cudagraphs else None)
+        policy = torch.compile(agent.actor)
+        print("--compile: the update and the policy compile on their first call (tens of seconds)")
+
+    obs = np.zeros((len(seeds), obs_dim))
+    done = np.ones(len(seeds), dtype=bool)  # each seed's episode ended: its env resets before the next step
+    returns, lengths = np.zeros(len(seeds)), np.zeros(len(seeds), dtype=int)
+    interval, step = Interval(len(seeds)), start_step
+    with runs, StopOnSignal() as stop:
+        for step in range(start_step + 1, args.total_timesteps + 1):
+            for k in np.flatnonzero(done):  # a new episode for each seed whose last one ended
+                obs[k], _ = envs[k].reset()
+            returns[done], lengths[done], done[:] = 0.0, 0, False
+            # Collect: uniform actions during burn-in, then mu(x) + exploration noise; one step of each seed's env
+            if step <= args.learning_starts:
+                action = np.stack([env.action_space.sample() for env in envs])
+            else:
+                action = act(policy, obs, args.exploration_noise, rngs)
+                runs.end_seeds_where(~np.isfinite(action).all(1), f"non-finite actor output at step {step}")
+            next_obs, reward, terminated = obs.copy(), np.zeros(len(seeds)), np.zeros(len(seeds), dtype=bool)
+            for k in runs.training():
+                next_obs[k], reward[k], terminated[k], truncated, _ = envs[k].step(action[k])
+                done[k] = terminated[k] or truncated
+            # Store (x, u, r, d, x'): d = terminated; a truncated transition keeps its real final x'
+            buffer.add(obs, action, reward, terminated, next_obs)
+            returns, lengths, obs = returns + reward, lengths + 1, next_obs
+            for k in np.flatnonzero(done):
+                interval.episode(k, returns[k], lengths[k])
+
+            # One update per env step after the burn-in; actor and targets every k-th update
+            if step > update_after:
+                updates += 1
+                batch = buffer.sample(args.batch_size, rngs)
+                interval.add(*update_step(agent, batch, updates % args.policy_frequency == 0, args, rngs))
+
+            evaluation = None
+            if step % args.eval_every == 0 or step == args.total_timesteps:
+                evaluation = evaluate(agent.actor, eval_envs, seeds, args.eval_episodes, runs.alive)
+            if evaluation is not None or step % args.log_every == 0 or stop.signal or step == args.stop_after_step:
+                runs.write_rows(step, interval, evaluation)  # (a partial interval when stopping, so no log is lost)
+            if args.checkpoint_every and step % args.checkpoint_every == 0:
+                runs.save(step, updates, agent, buffer, rngs, envs, done)
+            if stop.signal or step == args.stop_after_step:
+                break
+    # Reached only after the loop ended or stopped cleanly (a failure above leaves the last checkpoint)
+    if args.save_model:
+        runs.save(step, updates, agent, buffer, rngs, envs, done)
+    return runs.finish(step, stop.signal, agent.actor)
+
+
+# =============================================================================================
+# Plumbing: run folders, metrics.csv, checkpoints and resume, signals, video. None of it is the
+# algorithm: a reader can stop here.
+# =============================================================================================
 COLUMNS = ["step", "time", "sps", "train_return", "train_length", "train_episodes", "eval_return", "eval_std",
            "eval_success", "critic_loss", "actor_loss", "q_mean", "propensity_accuracy", "beta_mean",
            "beta_tilde_mean", "ess"]
+NETWORKS = ("actor", "critic", "actor_target", "critic_target")
+START = int(time.time())  # in the default run names
+OPTIMIZERS = ("actor_opt", "critic_opt")
+
+
+def run_dirs(args, seeds):
+    """Each seed's run folder: that of its --resume checkpoint, else --output-dir/--run-name with {seed}
+    filled in (a name without {seed} gets __s<seed> when there are several seeds)."""
+    if args.resume:
+        return [Path(args.resume.replace("{seed}", str(seed))).parent for seed in seeds]
+    name = args.run_name or f"{args.env}__{ALGO}__{{seed}}__{START}"
+    name += "__s{seed}" if "{seed}" not in name and len(seeds) > 1 else ""
+    return [Path(args.output_dir) / name.replace("{seed}", str(seed)) for seed in seeds]
+
+
+def check_paths(args, seeds):
+    """The checkpoints the run will read and the folders it will write, checked before any is touched."""
+    reads = [args.checkpoint] if args.eval_only else [args.resume.replace("{seed}", str(s)) for s in seeds] if args.resume else []
+    for path in reads:
+        if not Path(path).is_file():
+            fail(f"checkpoint {path} {'is not a file' if Path(path).exists() else 'does not exist'}")
+    for folder in [] if args.eval_only else run_dirs(args, seeds):
+        if not args.resume and any((folder / name).exists() for name in ("config.json", "metrics.csv", "model.pt")):
+            fail(f"{folder} already holds a run: pass a new --run-name, or --resume {folder / 'model.pt'}")
+        there = next(p for p in (folder, *folder.parents) if p.exists())
+        if not there.is_dir():
+            fail(f"cannot make the run folder {folder}: {there} is a file")
+        if not os.access(there, os.W_OK):
+            fail(f"cannot write the run folder {folder}: {there} is not writable")
+
+
+class Interval:
+    """Each seed's update statistics, summed on the device and read once per row, and its finished episodes."""
+
+    def __init__(self, seeds):
+        self.seeds = seeds
+        self.reset()
+
+    def reset(self):
+        self.critic = self.actor = None
+        self.n_critic = self.n_actor = 0
+        self.returns, self.lengths = [[] for _ in range(self.seeds)], [[] for _ in range(self.seeds)]
+
+    def add(self, critic_stats, actor_stats):
+        self.critic = critic_stats if self.critic is None else self.critic + critic_stats
+        self.n_critic += 1
+        if actor_stats is not None:
+            self.actor = actor_stats if self.actor is None else self.actor + actor_stats
+            self.n_actor += 1
+
+    def episode(self, k, episode_return, length):
+        self.returns[k].append(float(episode_return))
+        self.lengths[k].append(int(length))
+
+    def rows(self):
+        """Each seed's means over the interval, then a new interval."""
+        critic = (self.critic / self.n_critic).tolist() if self.n_critic else None
+        actor = (self.actor / self.n_actor).tolist() if self.n_actor else None
+        rows = []
+        for k in range(self.seeds):
+            row = {}
+            if self.returns[k]:
+                row.update(train_return=float(np.mean(self.returns[k])), train_length=float(np.mean(self.lengths[k])),
+                           train_episodes=len(self.returns[k]))
+            if critic:
+                row["critic_loss"], row["q_mean"] = critic[k]
+            if actor:
+                row.update(zip(["actor_loss", "propensity_accuracy", "beta_mean", "beta_tilde_mean", "ess"], actor[k]))
+            rows.append(row)
+        self.reset()
+        return rows
+
+
+class StopOnSignal:
+    """SIGINT / SIGTERM ask the loop to finish its step, log and checkpoint; a second one exits at once."""
+
+    def __enter__(self):
+        self.signal = None
+        self.previous = {s: signal.signal(s, self.handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def handle(self, signum, frame):
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = signal.Signals(signum).name
+        print(f"\n{self.signal}: finishing this step, then saving and exiting (again to quit at once)", flush=True)
+
+    def __exit__(self, *exc):
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)
+
+
+class Runs:
+    """The run folder of each seed: config.json, metrics.csv (and tensorboard / W&B), model.pt and the
+    replay buffer's chunks beside it; and which seeds still train (one whose numbers go non-finite ends
+    alone, its folder saying where, and the others go on)."""
+
+    def __init__(self, args, seeds, device, checkpoints):
+        self.args, self.seeds, self.dirs = args, seeds, run_dirs(args, seeds)
+        self.alive, self.ended = [True] * len(seeds), []
+        self.chunks = [ckpt["buffer"]["chunks"] if ckpt["buffer"] else [] for ckpt in checkpoints or [{"buffer": None}] * len(seeds)]
+        self.saved_rows = 0  # the buffer's transitions already in chunks
+        start_step = checkpoints[0]["step"] if checkpoints else 0
+        for folder, seed in zip(self.dirs, seeds):
+            folder.mkdir(parents=True, exist_ok=True)
+            config = run_config(args, device, seed)
+            if checkpoints:
+                old = json.loads((folder / "config.json").read_text()) if (folder / "config.json").exists() else config
+                config = {**old, "resumes": old.get("resumes", []) + [config]}
+                trim_metrics(folder / "metrics.csv", start_step)
+            else:
+                (folder / "metrics.csv").write_text(",".join(COLUMNS) + "\n")
+            (folder / "config.json").write_text(json.dumps(config, indent=2))
+        self.metrics = [open(folder / "metrics.csv", "a") for folder in self.dirs]
+        self.writers, self.wandb = [], []
+        if args.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+            self.writers = [SummaryWriter(str(folder)) for folder in self.dirs]
+        if args.track:
+            import wandb
+            self.wandb = [wandb.init(project=args.wandb_project, name=folder.name, dir=str(folder), resume="allow",
+                                     config={**dataclasses.asdict(args), "seed": seed}, reinit="create_new")
+                          for folder, seed in zip(self.dirs, seeds)]
+        self.last_train, self.last_eval = [math.nan] * len(seeds), [math.nan] * len(seeds)
+        self.started = self.interval_start = time.time()
+        self.interval_step = start_step
+
+    def training(self):
+        return [k for k, on in enumerate(self.alive) if on]
+
+    def end_seeds_where(self, which, message):
+        for k in np.flatnonzero(np.asarray(which) & np.array(self.alive)):
+            self.end(k, message)
+
+    def end(self, k, message):
+        """Seed k stops training; its logs and last good checkpoint stay, its folder's error.txt says why."""
+        path = self.dirs[k] / "model.pt"
+        message = (f"seed {self.seeds[k]}: {message}; logs kept in {self.dirs[k]}, last good checkpoint "
+                   f"{path if path.exists() else '(none)'} left as it was")
+        (self.dirs[k] / "error.txt").write_text(message + "\n")
+        print(message, flush=True)
+        self.alive[k] = False
+        self.ended.append(message)
+        if not any(self.alive):
+            fail("; ".join(self.ended))
+
+    def write_rows(self, step, interval, evaluation):
+        """A row of each training seed's metrics.csv (and tensorboard / W&B), and a progress line."""
+        now = time.time()
+        sps = (step - self.interval_step) / max(now - self.interval_start, 1e-9)
+        for k, row in enumerate(interval.rows()):
+            if not self.alive[k]:
+                continue
+            row.update(step=step, time=round(now - self.started, 2), sps=round(sps, 1))
+            self.last_train[k] = row.get("train_return", self.last_train[k])
+            if evaluation is not None:
+                row["eval_return"], row["eval_std"], row["eval_success"] = evaluation[k]
+                self.last_eval[k] = evaluation[k][0]
+            self.metrics[k].write(format_row(row))
+            self.metrics[k].flush()
+            scalars = {key: v for key, v in row.items() if isinstance(v, (int, float)) and math.isfinite(v)}
+            for writer in self.writers[k:k + 1]:
+                for key, value in scalars.items():
+                    writer.add_scalar(key, value, step)
+            for run in self.wandb[k:k + 1]:
+                run.log(scalars, step=step)
+            for key in ("critic_loss", "actor_loss", "q_mean"):
+                if key in row and not math.isfinite(row[key]):
+                    self.end(k, f"non-finite {key} in steps {self.interval_step + 1}-{step}")
+        eta = (self.args.total_timesteps - step) / max(sps, 1e-9)
+        on = self.training()
+        print(f"{step}/{self.args.total_timesteps} | {sps:.0f} SPS" + (f" x {len(on)} seeds" if len(self.seeds) > 1 else "")
+              + f" | ETA {eta / 60:.0f} min | train return {' '.join(f'{self.last_train[k]:.1f}' for k in on)}"
+              f" | eval return {' '.join(f'{self.last_eval[k]:.1f}' for k in on)}", flush=True)
+        self.interval_start, self.interval_step = time.time(), step
+
+    def save(self, step, updates, agent, buffer, rngs, envs, episode_ended):
+        """model.pt of each training seed, atomically, with the buffer rows added since the last checkpoint in
+        a new chunk file beside it; chunks no checkpoint names any more are deleted only after the rename."""
+        for k in self.training():
+            folder = self.dirs[k]
+            if self.args.save_buffer:
+                self.chunks[k] = save_chunk(folder, buffer, k, self.chunks[k], self.saved_rows)
+            state = {"algo": ALGO, "env": self.args.env, "hidden_size": self.args.hidden_size, "seed": self.seeds[k],
+                     "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim, "step": step, "updates": updates,
+                     "episode_boundary": bool(episode_ended[k]), "args": dataclasses.asdict(self.args),
+                     **{name: seed_slice(net.named_parameters(), k) for name, net in zip(NETWORKS, agent)},
+                     **{name: optimizer_slice(opt, k) for name, opt in zip(OPTIMIZERS, agent[4:])},
+                     "rng": {"torch": rngs[k].get_state(), "env": envs[k].unwrapped.np_random.bit_generator.state,
+                             "action_space": envs[k].action_space.np_random.bit_generator.state},
+                     "buffer": {"chunks": self.chunks[k], "added": buffer.added, "capacity": buffer.capacity}
+                     if self.args.save_buffer else None}
+            save_atomic(state, folder / "model.pt")
+            named = {name for *_, name in self.chunks[k]} if self.args.save_buffer else set()
+            for chunk in (folder / "buffer").glob("*.npy") if (folder / "buffer").exists() else []:
+                if chunk.name not in named:
+                    chunk.unlink()
+        self.saved_rows = buffer.added
+
+    def restore(self, checkpoints, agent, buffer, rngs, envs):
+        """Each seed's networks, optimizers, random streams and buffer from its checkpoint; returns the step, the
+        update count, and whether the buffer must be refilled (a checkpoint without one)."""
+        for k, ckpt in enumerate(checkpoints):
+            for name, net in zip(NETWORKS, agent):
+                put_slice(net.named_parameters(), ckpt[name], k)
+            for name, opt in zip(OPTIMIZERS, agent[4:]):
+                put_optimizer_slice(opt, ckpt[name], k)
+            rngs[k].set_state(ckpt["rng"]["torch"])
+            envs[k].unwrapped.np_random.bit_generator.state = ckpt["rng"]["env"]
+            envs[k].action_space.np_random.bit_generator.state = ckpt["rng"]["action_space"]
+        saved = [ckpt["buffer"] for ckpt in checkpoints]
+        refill = any(b is None for b in saved) or len({b["added"] for b in saved}) > 1
+        if refill:
+            self.chunks = [[] for _ in checkpoints]
+            print(f"resuming without a saved replay buffer: refilling it with {self.args.learning_starts} steps of "
+                  "the resumed policy (with its exploration noise) before the next update")
+        else:
+            buffer.added = saved[0]["added"]
+            for k, folder in enumerate(self.dirs):
+                load_chunks(folder, buffer, k, saved[k]["chunks"])
+            self.saved_rows = buffer.added
+        if not all(ckpt["episode_boundary"] for ckpt in checkpoints):
+            print("the checkpoint fell mid-episode: the resumed run starts a new episode")
+        print(f"resumed {', '.join(map(str, self.dirs))} at step {checkpoints[0]['step']}")
+        return checkpoints[0]["step"], checkpoints[0]["updates"], refill
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for f in self.metrics:
+            f.close()
+
+    def finish(self, step, stopped_by, actor):
+        """The end of a run: close the writers, say how it ended, and the video if asked."""
+        for writer in self.writers:
+            writer.close()
+        for run in self.wandb:
+            run.finish()
+        resume = Path(self.args.resume) if self.args.resume else run_dirs(self.args, ["{seed}"] * len(self.seeds))[0] / "model.pt"
+        if stopped_by:
+            raise SystemExit(f"stopped by {stopped_by} at step {step}; logs in {', '.join(map(str, self.dirs))}"
+                             + (f"; continue with --resume {resume}" if self.args.save_model else ""))
+        if self.ended:
+            fail("; ".join(self.ended))
+        if self.args.capture_video and step == self.args.total_timesteps:
+            record_video(actor, self.args.env, self.seeds, self.dirs)
+        print(f"{'done' if step == self.args.total_timesteps else 'stopped (--stop-after-step)'} at step {step}: "
+              f"eval return {' '.join(f'{v:.2f}' for v in self.last_eval)}; logs in {', '.join(map(str, self.dirs))}")
+        return {"run_dirs": [str(d) for d in self.dirs], "run_dir": str(self.dirs[0]), "step": step,
+                "eval_returns": self.last_eval, "eval_return": self.last_eval[0]}
+
+
+def seed_slice(named_tensors, k):
+    return {name: t.detach()[k].cpu().clone() for name, t in named_tensors}
+
+
+@torch.no_grad()
+def put_slice(named_tensors, saved, k):
+    for name, t in named_tensors:
+        t[k] = saved[name].to(t.device)
+
+
+def optimizer_slice(opt, k):
+    """Seed k's part of Adam's state: its slice of every moment, and the step count all seeds share."""
+    return [{key: v[k].cpu().clone() if v.dim() else v.cpu().clone() for key, v in opt.state[p].items()}
+            for p in opt.param_groups[0]["params"]]
+
+
+@torch.no_grad()
+def put_optimizer_slice(opt, saved, k):
+    for p, state in zip(opt.param_groups[0]["params"], saved):
+        if not opt.state[p]:  # a fresh optimizer: the moments of every seed, filled in one by one
+            opt.state[p] = {key: torch.zeros_like(p) if v.dim() else v.to(p.device) for key, v in state.items()}
+        for key, v in state.items():
+            if v.dim():
+                opt.state[p][key][k] = v.to(p.device)
+            else:
+                opt.state[p][key].copy_(v)
+
+
+def save_chunk(folder, buffer, k, chunks, saved_rows):
+    """The transitions [saved_rows, added) of seed k still in the ring, as a new chunk file buffer/first-last.npy
+    (written, flushed and synced before the checkpoint names it); returns the chunks the checkpoint names."""
+    first, last = max(saved_rows, buffer.added - buffer.capacity), buffer.added
+    chunks = [c for c in chunks if c[1] > last - buffer.capacity]  # the chunks still (partly) in the ring
+    if last > first:
+        name = f"{first:012d}-{last:012d}.npy"
+        (folder / "buffer").mkdir(exist_ok=True)
+        rows = buffer.data[k, torch.arange(first, last) % buffer.capacity].cpu().numpy()
+        tmp = folder / "buffer" / (name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.save(f, rows)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, folder / "buffer" / name)
+        chunks = [c for c in chunks if c[2] != name] + [[first, last, name]]
+    return chunks
+
+
+def load_chunks(folder, buffer, k, chunks):
+    """Seed k's transitions from the chunks its checkpoint names: each one back in row t % capacity, the
+    newest `capacity` of them (fewer rows under a smaller --buffer-size)."""
+    oldest = buffer.added - buffer.capacity
+    for first, last, name in chunks:
+        rows = np.load(folder / "buffer" / name)
+        t = torch.arange(first, last)
+        keep = t >= oldest
+        buffer.data[k, t[keep] % buffer.capacity] = torch.from_numpy(rows)[keep].to(buffer.data.device)
 
 
 def save_atomic(obj, path):
-    """torch.save to a temporary file, then rename: a kill at any moment leaves the old file whole."""
+    """torch.save to a temporary file, flushed and synced, then renamed: a kill at any moment leaves the old file whole."""
     tmp = Path(str(path) + ".tmp")
-    torch.save(obj, tmp)
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
-def load_checkpoint(path, args, obs_dim, act_dim):
-    """The checkpoint at `path`, refused with one line if it is from another algorithm, env or network."""
+def load_checkpoint(path, args, obs_dim, act_dim, seed=None):
+    """The checkpoint at `path`, refused with one line if it is of another algorithm, env, network or seed."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        found = {k: ckpt.get(k) for k in ("algo", "env", "hidden_size", "obs_dim", "act_dim", "seed")}
     except Exception as error:
-        fail(f"cannot read checkpoint {path}: {error}")
-    found = {k: ckpt.get(k) for k in ("algo", "env", "hidden_size", "obs_dim", "act_dim")}
+        fail(f"cannot read checkpoint {path}: {type(error).__name__}: {error}")
     wanted = {"algo": ALGO, "env": args.env, "hidden_size": args.hidden_size, "obs_dim": obs_dim, "act_dim": act_dim}
-    for key in wanted:
-        if found[key] != wanted[key]:
-            fail(f"checkpoint {path} is for {key} {found[key]!r}, this run has {wanted[key]!r}")
+    for key, value in {**wanted, **({} if seed is None else {"seed": seed})}.items():
+        if found[key] != value:
+            fail(f"checkpoint {path} is for {key} {found[key]!r}, this run has {value!r}")
     return ckpt
+
+
+def load_checkpoints(args, seeds, obs_dim, act_dim):
+    """Each seed's checkpoint for --resume, all at one step (the seeds train in lockstep), buffer chunks present."""
+    paths = [args.resume.replace("{seed}", str(seed)) for seed in seeds]
+    checkpoints = [load_checkpoint(path, args, obs_dim, act_dim, seed) for path, seed in zip(paths, seeds)]
+    steps = {ckpt["step"] for ckpt in checkpoints}
+    if len(steps) > 1:
+        fail("the checkpoints are at different steps (" + ", ".join(f"seed {s}: {c['step']}" for s, c in zip(seeds, checkpoints))
+             + "): resume them in groups of one step each")
+    step = steps.pop()
+    if args.total_timesteps < step:
+        fail(f"--total-timesteps ({args.total_timesteps}) is below the checkpoint's step ({step})")
+    if 0 < args.stop_after_step <= step:
+        fail(f"--stop-after-step ({args.stop_after_step}) must be after the checkpoint's step ({step})")
+    for path, ckpt in zip(paths, checkpoints):
+        for *_, name in ckpt["buffer"]["chunks"] if ckpt["buffer"] else []:
+            if not (Path(path).parent / "buffer" / name).is_file():
+                fail(f"checkpoint {path} names the buffer chunk buffer/{name}, which is missing")
+    return checkpoints
+
+
+def evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim):
+    """--eval-only: the deterministic evaluation of one checkpoint's actor (and its video, if asked)."""
+    ckpt = load_checkpoint(args.checkpoint, args, obs_dim, act_dim)
+    put_slice(agent.actor.named_parameters(), ckpt["actor"], 0)
+    [(mean, std, success)] = evaluate(agent.actor, eval_envs, seeds, args.eval_episodes)
+    print(f"eval return {mean:.2f} +- {std:.2f} over {args.eval_episodes} episodes"
+          + ("" if math.isnan(success) else f", success rate {success:.2f}") + f" (step {ckpt['step']})")
+    if args.capture_video:
+        record_video(agent.actor, args.env, seeds, [Path(args.checkpoint).parent])
+    return {"eval_return": mean, "eval_std": std, "eval_success": success}
+
+
+def record_video(actor, env_id, seeds, folders):
+    """One deterministic episode of each seed as an mp4 in folder/videos; says why not where it cannot."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        from gymnasium.utils.save_video import save_video
+        envs = [make_env(env_id, seed, render_mode="rgb_array_list") for seed in seeds]
+        evaluate(actor, envs, seeds, 1)
+        for env, folder in zip(envs, folders):
+            save_video(env.render(), str(folder / "videos"), fps=env.metadata.get("render_fps", 30), name_prefix="eval")
+            print(f"video written to {folder / 'videos'}")
+    except Exception as error:  # no EGL/OSMesa renderer on this machine
+        print(f"no video: {type(error).__name__}: {error} (needs moviepy and MUJOCO_GL=egl or osmesa)")
 
 
 def trim_metrics(path, last_step):
@@ -376,7 +918,7 @@ def trim_metrics(path, last_step):
     path.write_text("".join(lines[:1] + keep) if lines else ",".join(COLUMNS) + "\n")
 
 
-def run_config(args, device):
+def run_config(args, device, seed):
     """Every flag, the package versions and the hash of this file, so a result traces to its code."""
     source = Path(__file__).resolve()
     try:
@@ -389,291 +931,16 @@ def run_config(args, device):
         mujoco_version = mujoco.__version__
     except ImportError:
         mujoco_version = None
-    return {"algo": ALGO, "args": dataclasses.asdict(args), "argv": sys.argv, "device": str(device),
-            "threads": torch.get_num_threads(), "file_sha256": hashlib.sha256(source.read_bytes()).hexdigest(),
-            "git_commit": commit, "python": sys.version.split()[0], "torch": torch.__version__,
-            "gymnasium": gym.__version__, "mujoco": mujoco_version, "numpy": np.__version__,
-            "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    return {"algo": ALGO, "args": {**dataclasses.asdict(args), "seed": seed, "group": [args.seed, args.num_seeds]},
+            "argv": sys.argv, "device": str(device), "threads": torch.get_num_threads(),
+            "file_sha256": hashlib.sha256(source.read_bytes()).hexdigest(), "git_commit": commit,
+            "python": sys.version.split()[0], "torch": torch.__version__, "gymnasium": gym.__version__,
+            "mujoco": mujoco_version, "numpy": np.__version__, "started": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def format_row(row):
     return ",".join("" if row.get(c) is None or (isinstance(row[c], float) and math.isnan(row[c]))
                     else f"{row[c]:.6g}" if isinstance(row[c], float) else str(row[c]) for c in COLUMNS) + "\n"
-
-
-# ---------------------------------------------------------------------------------------------
-# Training loop
-# ---------------------------------------------------------------------------------------------
-def main(argv=None):
-    args = parse_args(argv)
-    check_args(args)
-    args.exp_name = args.exp_name or ALGO
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          "cpu" if args.device == "auto" else args.device)
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
-    if args.torch_deterministic:  # (imports torch's compiler stack, about 3 s, so only when asked)
-        torch.use_deterministic_algorithms(True)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-
-    env = make_env(args.env, args.seed)
-    eval_env = make_env(args.env, args.seed + 100)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    low, high = env.action_space.low, env.action_space.high
-
-    # Initialise the actor mu_theta, the critics Q_phi1, Q_phi2 and their targets
-    actor = Actor(obs_dim, act_dim, args.hidden_size, low, high).to(device)
-    critic = Critic(obs_dim, act_dim, args.hidden_size, n=2).to(device)
-    actor_target = Actor(obs_dim, act_dim, args.hidden_size, low, high).to(device)
-    critic_target = Critic(obs_dim, act_dim, args.hidden_size, n=2).to(device)
-    actor_target.load_state_dict(actor.state_dict())
-    critic_target.load_state_dict(critic.state_dict())
-    actor_target.requires_grad_(False)
-    critic_target.requires_grad_(False)
-    fused = {"fused": True} if device.type in ("cpu", "cuda") else {"foreach": True}
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, **fused)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, **fused)
-    actor_params = list(actor.parameters())
-
-    if args.eval_only:
-        ckpt = load_checkpoint(args.checkpoint, args, obs_dim, act_dim)
-        actor.load_state_dict(ckpt["actor"])
-        mean, std, success = evaluate(actor, eval_env, args.seed, args.eval_episodes)
-        print(f"eval return {mean:.2f} +- {std:.2f} over {args.eval_episodes} episodes"
-              + ("" if math.isnan(success) else f", success rate {success:.2f}") + f" (step {ckpt['step']})")
-        if args.capture_video:
-            record_video(actor, args.env, args.seed, Path(args.checkpoint).parent / "videos")
-        return {"eval_return": mean, "eval_std": std, "eval_success": success}
-
-    # The run folder: never overwrite another run's files (a refused --resume leaves its run as it was)
-    ckpt = load_checkpoint(args.resume, args, obs_dim, act_dim) if args.resume else None
-    if args.resume:
-        run_dir = Path(args.resume).parent
-    else:
-        run_name = args.run_name or f"{args.env}__{ALGO}__{args.seed}__{int(time.time())}"
-        run_dir = Path(args.output_dir) / run_name
-        if any((run_dir / name).exists() for name in ("config.json", "metrics.csv", "model.pt")):
-            fail(f"{run_dir} already holds a run: pass a new --run-name, or --resume {run_dir / 'model.pt'}")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    config = run_config(args, device)
-    if args.resume:
-        old = json.loads((run_dir / "config.json").read_text()) if (run_dir / "config.json").exists() else config
-        config = {**old, "resumes": old.get("resumes", []) + [config]}
-    (run_dir / "config.json").write_text(json.dumps(config, indent=2))
-    checkpoint_path = run_dir / "model.pt"
-
-    buffer = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)  # torch.empty: pages are touched as it fills
-    start_step, updates, obs = 0, 0, None
-    env.reset(seed=args.seed)
-    if args.resume:
-        for name, net in (("actor", actor), ("critic", critic), ("actor_target", actor_target),
-                          ("critic_target", critic_target), ("actor_opt", actor_opt), ("critic_opt", critic_opt)):
-            net.load_state_dict(ckpt[name])
-        start_step, updates, rng = ckpt["step"], ckpt["updates"], ckpt["rng"]
-        random.setstate(rng["python"])
-        np.random.set_state(rng["numpy"])
-        torch.set_rng_state(rng["torch"])
-        if device.type == "cuda" and rng["cuda"] is not None:
-            torch.cuda.set_rng_state(rng["cuda"], device)
-        env.unwrapped.np_random.bit_generator.state = rng["env"]
-        env.action_space.np_random.bit_generator.state = rng["action_space"]
-        if ckpt.get("buffer") is not None:
-            buffer.load_state_dict(ckpt["buffer"])
-        else:
-            print("resuming without a saved buffer (--save-buffer): learning restarts from an empty buffer")
-        if not ckpt["episode_boundary"]:
-            print("the checkpoint fell mid-episode: the resumed run starts a new episode")
-        trim_metrics(run_dir / "metrics.csv", start_step)
-        print(f"resumed {run_dir} at step {start_step}")
-    else:
-        (run_dir / "metrics.csv").write_text(",".join(COLUMNS) + "\n")
-    metrics = open(run_dir / "metrics.csv", "a")
-
-    writer = wandb = None
-    if args.tensorboard:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:
-            fail("--tensorboard needs the tensorboard package: pip install tensorboard")
-        writer = SummaryWriter(str(run_dir))
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            fail("--track needs the wandb package: pip install wandb")
-        wandb.init(project=args.wandb_project, name=run_dir.name, config=dataclasses.asdict(args), resume="allow")
-
-    def checkpoint_state(step):
-        return {"algo": ALGO, "env": args.env, "hidden_size": args.hidden_size, "obs_dim": obs_dim,
-                "act_dim": act_dim, "step": step, "updates": updates, "episode_boundary": obs is None,
-                "actor": actor.state_dict(), "critic": critic.state_dict(), "actor_target": actor_target.state_dict(),
-                "critic_target": critic_target.state_dict(), "actor_opt": actor_opt.state_dict(),
-                "critic_opt": critic_opt.state_dict(), "args": dataclasses.asdict(args),
-                "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-                        "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
-                        "env": env.unwrapped.np_random.bit_generator.state,
-                        "action_space": env.action_space.np_random.bit_generator.state},
-                "buffer": buffer.state_dict() if args.save_buffer else None}
-
-    def save_checkpoint(step):
-        if args.save_buffer:
-            print(f"writing checkpoint with a buffer of {buffer.size} transitions "
-                  f"({buffer.size * buffer.data.shape[1] * 4 / 2**20:.0f} MiB)")
-        save_atomic(checkpoint_state(step), checkpoint_path)
-
-    def update(batch, update_actor):
-        """Algorithm 1, steps 2-6, on one minibatch; returns device tensors only (no sync)."""
-        # Step 2: the target y
-        y = td_target(batch, actor_target, critic_target, args.gamma, args.policy_noise, args.noise_clip)
-        # Step 3: both critics regress y, (1/|B|) sum (y - Q_i(x, u))^2 each
-        q = critic(batch.obs, batch.actions)
-        critic_loss = ((q - y) ** 2).mean(1).sum()
-        critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        critic_opt.step()
-        critic_stats = torch.stack([critic_loss.detach(), q.detach().mean()])
-        if not update_actor:
-            return critic_stats, None
-        action = actor(batch.obs)
-        # Step 4: propensity beta~ of the buffer's actions under the current actor (1 without --propensity)
-        beta_tilde, stats = None, []
-        if args.propensity:
-            beta_tilde, accuracy, beta_mean = propensity_weights(batch.actions / actor.scale, action / actor.scale,
-                                                                 args.propensity_l2, args.propensity_steps)
-            ess = beta_tilde.sum() ** 2 / (len(beta_tilde) * (beta_tilde ** 2).sum())
-            stats = [accuracy, beta_mean, beta_tilde.mean(), ess]
-        # Step 5: the actor ascends beta~ min(Q1, Q2) at its own action
-        loss = actor_loss(batch.obs, action, critic, beta_tilde, args.actor_min_q)
-        actor_opt.zero_grad(set_to_none=True)
-        loss.backward(inputs=actor_params)
-        actor_opt.step()
-        # Step 6: Polyak averaging of all targets
-        soft_update(critic_target, critic, args.tau)
-        soft_update(actor_target, actor, args.tau)
-        return critic_stats, torch.stack([loss.detach()] + stats)
-
-    policy = actor
-    if args.compile:  # opt-in; measured no faster on a 2-core CPU after a ~20 s compile (README, Speed)
-        update = torch.compile(update, mode="reduce-overhead" if args.cudagraphs else None)
-        policy = torch.compile(actor)
-        print("--compile: the update and the policy compile on their first call (tens of seconds)")
-
-    # Stop cleanly on SIGINT / SIGTERM: finish the step, flush the logs, checkpoint; twice: at once
-    stop = {"signal": None}
-
-    def on_signal(signum, frame):
-        if stop["signal"] is not None:
-            raise KeyboardInterrupt
-        stop["signal"] = signal.Signals(signum).name
-        print(f"\n{stop['signal']}: finishing this step, then saving and exiting (again to quit at once)", flush=True)
-
-    previous_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    # Interval statistics, summed on the device and read once per --log-every steps
-    sums = {"critic": None, "actor": None, "n_critic": 0, "n_actor": 0, "returns": [], "lengths": []}
-    episode_return, episode_length, last_eval, last_train = 0.0, 0, math.nan, math.nan
-    interval_start, interval_step, run_start = time.time(), start_step, time.time()
-
-    def write_row(step, evaluation=None):
-        nonlocal interval_start, interval_step, last_train
-        now = time.time()
-        row = {"step": step, "time": round(now - run_start, 2), "sps": round((step - interval_step) / max(now - interval_start, 1e-9), 1)}
-        if sums["returns"]:
-            last_train = float(np.mean(sums["returns"]))
-            row.update(train_return=last_train, train_length=float(np.mean(sums["lengths"])), train_episodes=len(sums["returns"]))
-        if sums["n_critic"]:
-            row["critic_loss"], row["q_mean"] = (sums["critic"] / sums["n_critic"]).tolist()
-        if sums["n_actor"]:
-            values = (sums["actor"] / sums["n_actor"]).tolist()
-            row.update(zip(["actor_loss", "propensity_accuracy", "beta_mean", "beta_tilde_mean", "ess"], values))
-        if evaluation is not None:
-            row["eval_return"], row["eval_std"], row["eval_success"] = evaluation
-        metrics.write(format_row(row))
-        metrics.flush()
-        if writer is not None or wandb is not None:
-            scalars = {k: v for k, v in row.items() if isinstance(v, (int, float)) and math.isfinite(v)}
-            for key, value in scalars.items():
-                if writer is not None:
-                    writer.add_scalar(key, value, step)
-            if wandb is not None:
-                wandb.log(scalars, step=step)
-        eta = (args.total_timesteps - step) / max(row["sps"], 1e-9)
-        print(f"{step}/{args.total_timesteps} | {row['sps']:.0f} SPS | ETA {eta / 60:.0f} min | "
-              f"train return {last_train:.1f} | eval return {last_eval:.1f}", flush=True)
-        for key in ("critic_loss", "actor_loss", "q_mean"):
-            if key in row and not math.isfinite(row[key]):
-                fail(f"non-finite {key} in steps {interval_step + 1}-{step}; logs kept, last good checkpoint "
-                     f"{checkpoint_path if checkpoint_path.exists() else '(none)'} left as it was")
-        sums.update(critic=None, actor=None, n_critic=0, n_actor=0, returns=[], lengths=[])
-        interval_start, interval_step = time.time(), step
-
-    step = start_step
-    try:
-        for step in range(start_step + 1, args.total_timesteps + 1):
-            if obs is None:
-                obs, _ = env.reset()
-                episode_return, episode_length = 0.0, 0
-            # Collect: uniform actions during burn-in, then mu(x) + exploration noise
-            if step <= args.learning_starts:
-                action = env.action_space.sample()
-            else:
-                action = act(policy, obs, args.exploration_noise)
-                if not np.all(np.isfinite(action)):
-                    fail(f"non-finite actor output at step {step}; logs kept")
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            # Store (x, u, r, d, x'): d = terminated; a truncated transition keeps its real final x'
-            buffer.add(obs, action, reward, terminated, next_obs)
-            episode_return += float(reward)
-            episode_length += 1
-            obs = next_obs
-            if terminated or truncated:
-                sums["returns"].append(episode_return)
-                sums["lengths"].append(episode_length)
-                obs = None
-
-            # One update per env step after the burn-in; actor and targets every k-th update
-            if step > args.learning_starts:
-                updates += 1
-                critic_stats, actor_stats = update(buffer.sample(args.batch_size), updates % args.policy_frequency == 0)
-                sums["critic"] = critic_stats if sums["critic"] is None else sums["critic"] + critic_stats
-                sums["n_critic"] += 1
-                if actor_stats is not None:
-                    sums["actor"] = actor_stats if sums["actor"] is None else sums["actor"] + actor_stats
-                    sums["n_actor"] += 1
-
-            evaluation = None
-            if step % args.eval_every == 0 or step == args.total_timesteps:
-                evaluation = evaluate(actor, eval_env, args.seed, args.eval_episodes)
-                last_eval = evaluation[0]
-            if evaluation is not None or step % args.log_every == 0:
-                write_row(step, evaluation)
-            elif stop["signal"] or step == args.stop_after_step:
-                write_row(step)  # the partial interval, so a stop loses no logs
-            if args.checkpoint_every and step % args.checkpoint_every == 0:
-                save_checkpoint(step)
-            if stop["signal"] or step == args.stop_after_step:
-                break
-    finally:
-        for s, handler in previous_handlers.items():
-            signal.signal(s, handler)
-        metrics.close()
-    # Reached only after the loop ended or stopped cleanly (a failure above leaves the last checkpoint)
-    if args.save_model:
-        save_checkpoint(step)
-    if writer is not None:
-        writer.close()
-    if wandb is not None:
-        wandb.finish()
-    if stop["signal"]:
-        raise SystemExit(f"stopped by {stop['signal']} at step {step}; logs in {run_dir}"
-                         + (f", checkpoint {checkpoint_path}: continue with --resume {checkpoint_path}" if args.save_model else ""))
-    if args.capture_video and step == args.total_timesteps:
-        record_video(actor, args.env, args.seed, run_dir / "videos")
-    print(f"{'done' if step == args.total_timesteps else 'stopped (--stop-after-step)'} at step {step}: "
-          f"eval return {last_eval:.2f}; logs in {run_dir}")
-    return {"run_dir": str(run_dir), "step": step, "eval_return": last_eval}
 
 
 if __name__ == "__main__":

@@ -2,7 +2,6 @@
 Methods"), the baseline of the DDPG++ paper, in one file.
 
     python td3.py --env Hopper-v4
-    python td3.py --env Hopper-v4 --num-seeds 8    # seeds 1..8 at once, one run folder each
 
 Twin critics and their targets; target y = r + gamma (1-d) min(Q1', Q2') at the target actor's
 action plus clipped noise (target policy smoothing); the actor and the targets updated on every
@@ -39,41 +38,42 @@ ALGO = "td3"
 # ---------------------------------------------------------------------------------------------
 # Flags
 # ---------------------------------------------------------------------------------------------
-def flag(default, help):
-    return field(default=default, metadata={"help": help})
+def flag(default, help, domain=None):
+    """A flag's default, help text and domain: an interval whose ends are numbers, inf or other flags."""
+    return field(default=default, metadata={"help": help, "domain": domain})
 
 
 @dataclass
 class Args:
     env: str = flag("Hopper-v4", "gymnasium env id with a bounded Box action space (also --env-id)")
-    seed: int = flag(1, "seed of the first run: its networks, random streams, envs and action spaces")
-    num_seeds: int = flag(1, "train seeds --seed .. --seed+K-1 in lockstep in one process, each its own run folder")
-    total_timesteps: int = flag(1_000_000, "environment steps to train for")
-    learning_starts: int = flag(1000, "steps of uniform random actions before the first update (burn-in)")
-    batch_size: int = flag(100, "minibatch size")
-    buffer_size: int = flag(1_000_000, "replay buffer capacity in transitions")
-    learning_rate: float = flag(1e-3, "Adam learning rate of the actor and the critics")
-    gamma: float = flag(0.99, "discount factor")
-    tau: float = flag(0.005, "Polyak step of the targets towards the online networks")
-    hidden_size: int = flag(256, "width of both hidden layers of every network")
-    exploration_noise: float = flag(0.1, "std of the Gaussian exploration noise, in units of (high-low)/2")
-    policy_frequency: int = flag(2, "update the actor and all targets on every k-th critic update")
-    policy_noise: float = flag(0.2, "std of the target policy smoothing noise, in units of (high-low)/2 (0: none)")
-    noise_clip: float = flag(0.5, "clip of the target policy smoothing noise, in units of (high-low)/2")
-    eval_every: int = flag(5000, "steps between deterministic evaluations")
-    eval_episodes: int = flag(10, "episodes of each evaluation, episode i seeded seed + 100 + i")
-    log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines")
+    seed: int = flag(1, "seed of the first run: its networks, random streams, envs and action spaces", "[0, inf)")
+    num_seeds: int = flag(1, "train seeds --seed .. --seed+K-1 in lockstep in one process, each its own run folder", "[1, inf)")
+    total_timesteps: int = flag(1_000_000, "environment steps to train for", "[1, inf)")
+    learning_starts: int = flag(1000, "steps of uniform random actions before the first update (burn-in)", "[0, --total-timesteps)")
+    batch_size: int = flag(100, "minibatch size", "[1, --buffer-size]")
+    buffer_size: int = flag(1_000_000, "replay buffer capacity in transitions", "[1, inf)")
+    learning_rate: float = flag(1e-3, "Adam learning rate of the actor and the critics", "(0, inf)")
+    gamma: float = flag(0.99, "discount factor", "[0, 1)")
+    tau: float = flag(0.005, "Polyak step of the targets towards the online networks", "(0, 1]")
+    hidden_size: int = flag(256, "width of both hidden layers of every network", "[1, inf)")
+    exploration_noise: float = flag(0.1, "std of the Gaussian exploration noise, in units of (high-low)/2", "[0, inf)")
+    policy_frequency: int = flag(2, "update the actor and all targets on every k-th critic update", "[1, inf)")
+    policy_noise: float = flag(0.2, "std of the target policy smoothing noise, in units of (high-low)/2 (0: none)", "[0, inf)")
+    noise_clip: float = flag(0.5, "clip of the target policy smoothing noise, in units of (high-low)/2", "[0, inf)")
+    eval_every: int = flag(5000, "steps between deterministic evaluations", "[1, inf)")
+    eval_episodes: int = flag(10, "episodes of each evaluation, episode i seeded seed + 100 + i", "[1, inf)")
+    log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
     device: str = flag("auto", "auto, cpu, cuda or cuda:N")
-    threads: int = flag(0, "torch CPU threads (0: torch's default)")
+    threads: int = flag(0, "torch CPU threads (0: torch's default)", "[0, 1024]")
     torch_deterministic: bool = flag(False, "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
     output_dir: str = flag("runs", "folder that holds the run folders")
     run_name: str = flag("", "name of each run folder, {seed} filled in (default: env__algo__{seed}__time)")
     exp_name: str = flag("", "experiment this run belongs to, for grouping in plots (default: the algorithm)")
     save_model: bool = flag(True, "write model.pt at the end of the run and when stopped")
-    checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: only at the end)")
+    checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: only at the end)", "[0, inf)")
     save_buffer: bool = flag(True, "keep the replay buffer with the checkpoint, each time only the rows added since the last")
     resume: str = flag("", "continue the run of this model.pt ({seed} in the path: each seed's), appending to its logs")
-    stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)")
+    stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)", "[0, --total-timesteps]")
     checkpoint: str = flag("", "model.pt to load for --eval-only")
     eval_only: bool = flag(False, "evaluate --checkpoint and exit")
     capture_video: bool = flag(False, "write an mp4 of one deterministic episode at the end (needs moviepy and a renderer)")
@@ -97,7 +97,8 @@ def parse_args(argv=None):
         if f.type is bool:
             parser.add_argument(*names, action=argparse.BooleanOptionalAction, default=f.default, help=f.metadata["help"])
         else:
-            parser.add_argument(*names, type=f.type, default=f.default, help=f.metadata["help"])
+            domain = f" (in {f.metadata['domain']})" if f.metadata["domain"] else ""
+            parser.add_argument(*names, type=f.type, default=f.default, help=f.metadata["help"] + domain)
     return Args(**vars(parser.parse_args(argv)))
 
 
@@ -106,41 +107,26 @@ def fail(message):
     raise SystemExit(f"{Path(__file__).name}: error: " + " ".join(str(message).split()))
 
 
-SEED_LIMIT = 2**32  # numpy's and gymnasium's seeds are below 2^32
+def in_domain(value, domain, args):
+    """Whether value lies in `domain`, e.g. "[0, 1)" or "[1, --buffer-size]" (nan lies in none)."""
+    ends = [float(getattr(args, end[2:].replace("-", "_")) if end.startswith("--") else end) for end in domain[1:-1].split(", ")]
+    return (ends[0] < value if domain[0] == "(" else ends[0] <= value) and (value < ends[1] if domain[-1] == ")" else value <= ends[1])
 
 
 def check_args(args):
-    """Every flag against its domain, and the combinations that cannot work: the first bad one ends the run
-    with one line, before any folder is made or any step taken."""
-    a, inf, top_seed = args, math.inf, SEED_LIMIT - args.num_seeds - 100 - args.eval_episodes
-    domains = [  # flag, the value is in its domain, the domain
-        ("num_seeds", a.num_seeds >= 1, "a positive integer"),
-        ("seed", 0 <= a.seed <= top_seed, f"in [0, {top_seed}] (the seeds it derives, up to seed + num-seeds + 100 + eval-episodes, stay below 2^32)"),
-        ("total_timesteps", a.total_timesteps >= 1, "a positive integer"),
-        ("learning_starts", 0 <= a.learning_starts < a.total_timesteps or a.eval_only, "in [0, --total-timesteps)"),
-        ("batch_size", 1 <= a.batch_size <= a.buffer_size, "in [1, --buffer-size]"),
-        ("buffer_size", a.buffer_size >= 1, "a positive integer"),
-        ("learning_rate", 0 < a.learning_rate < inf, "in (0, inf)"),
-        ("gamma", 0 <= a.gamma < 1, "in [0, 1)"),
-        ("tau", 0 < a.tau <= 1, "in (0, 1]"),
-        ("hidden_size", a.hidden_size >= 1, "a positive integer"),
-        ("exploration_noise", 0 <= a.exploration_noise < inf, "in [0, inf)"),
-        ("policy_frequency", a.policy_frequency >= 1, "a positive integer"),
-        ("policy_noise", 0 <= a.policy_noise < inf, "in [0, inf)"),
-        ("noise_clip", 0 <= a.noise_clip < inf, "in [0, inf)"),
-        ("eval_every", a.eval_every >= 1, "a positive integer"),
-        ("eval_episodes", a.eval_episodes >= 1, "a positive integer"),
-        ("log_every", a.log_every >= 1, "a positive integer"),
-        ("device", re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device), "auto, cpu, cuda or cuda:N"),
-        ("threads", 0 <= a.threads <= 1024, "in [0, 1024] (0: torch's default)"),
-        ("checkpoint_every", a.checkpoint_every >= 0, "a non-negative integer (0: only at the end)"),
-        ("stop_after_step", 0 <= a.stop_after_step <= a.total_timesteps, "in [0, --total-timesteps] (0: never)"),
-        ("run_name", "/" not in a.run_name and a.run_name not in (".", ".."), "a folder name, without /"),
-    ]
-    for name, ok, domain in domains:
-        if not ok:
-            fail(f"--{name.replace('_', '-')} must be {domain}, got {getattr(a, name)!r}")
+    """Every flag against its domain (the intervals in Args) and the combinations that cannot work: the first
+    bad one ends the run with one line, before any folder is made or any step taken."""
+    for f in dataclasses.fields(Args):
+        value, domain = getattr(args, f.name), f.metadata["domain"]
+        if domain and not in_domain(value, domain, args):
+            fail(f"--{f.name.replace('_', '-')} must be in {domain}, got {value!r}")
+    if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", args.device):
+        fail(f"--device must be auto, cpu, cuda or cuda:N, got {args.device!r}")
+    a, last_seed = args, args.seed + args.num_seeds - 1 + 100 + args.eval_episodes - 1  # the largest seed it derives
     combinations = [  # the flags cannot work together when ...
+        (last_seed >= 2**32, f"--seed {a.seed}: the seeds it derives (up to seed + num-seeds + 100 + eval-episodes) "
+                             "must stay below 2^32, numpy's and gymnasium's limit"),
+        ("/" in a.run_name or a.run_name in (".", ".."), f"--run-name must be a folder name, without /, got {a.run_name!r}"),
         (a.eval_only and not a.checkpoint, "--eval-only needs --checkpoint PATH"),
         (a.checkpoint and not a.eval_only, "--checkpoint is read by --eval-only; to continue a run, use --resume PATH"),
         (a.eval_only and bool(a.resume), "--eval-only and --resume cannot be combined"),
