@@ -5,7 +5,15 @@ set -euo pipefail
 
 KIT=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 ((BASH_VERSINFO[0] * 100 + BASH_VERSINFO[1] >= 403)) || { echo "run.sh needs bash >= 4.3 (macOS: brew install bash)" >&2; exit 1; }
-if [[ -x $KIT/.venv/bin/python ]]; then PY=$KIT/.venv/bin/python; else PY=python3; fi
+# The Python that runs the files: $PYTHON, else an active venv's or conda env's, else the checkout's .venv,
+# else python3; as an absolute path, so that SLURM array tasks run the same interpreter
+if [[ -n ${PYTHON:-} ]]; then PY=$PYTHON
+elif [[ -n ${VIRTUAL_ENV:-} && -x $VIRTUAL_ENV/bin/python ]]; then PY=$VIRTUAL_ENV/bin/python
+elif [[ -n ${CONDA_PREFIX:-} && -x $CONDA_PREFIX/bin/python ]]; then PY=$CONDA_PREFIX/bin/python
+elif [[ -x $KIT/.venv/bin/python ]]; then PY=$KIT/.venv/bin/python
+else PY=python3
+fi
+if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /* ]]; then PY=$PWD/$PY; fi
 
 usage() {
   cat <<'EOF'
@@ -22,6 +30,9 @@ Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
               --policy-noise 0.2, --no-actor-min-q, --propensity; and plain ddpgpp, 10 seeds
   quick       a laptop budget: Hopper and HalfCheetah at 100k steps, 3 seeds, ddpg td3 ddpgpp,
               plus ddpgpp --propensity on Hopper
+  mid         HalfCheetah and Walker2d at 300k steps, 3 seeds, ddpg td3 ddpgpp; and on HalfCheetah at
+              100k, ddpgpp with TD3's learning rate (1e-3), TD3's exploration noise (0.1), and both
+              (td3 and ddpgpp at 100k: the first 100k steps of the 300k runs, the same computation)
   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
   test        the test suite: python -m pytest -n 2 -q [pytest args]
   bench       speed: SPS after learning starts of each file at batch 100 and 256 on Hopper-v4 (median
@@ -40,8 +51,12 @@ Options:
   --env ENV          run the experiment's methods on ENV instead of its envs (e.g. ablation on
                      Walker2d); a name without -vN gets --env-version
   --env-version 4|5  MuJoCo env version (default 4)
-  --jobs N           runs at once on this machine (default 1), each with --threads nproc/N (>= 1);
+  --jobs N           processes at once on this machine (default 1), each with --threads nproc/N (>= 1);
                      with --slurm, at most N array tasks at once (default: no limit)
+  --seeds-per-process K
+                     train K seeds of a grid cell in one process (--num-seeds K; default 4): seeds
+                     1-4, 5-8, ... of each env and method share a process, locally and as one SLURM
+                     array task each
   --output-dir DIR   folder of the run folders (default runs)
   --dry-run          print the commands (with --slurm: the sbatch script) and run nothing
   --slurm            submit the grid as one SLURM job array, one run per task, instead of running
@@ -50,15 +65,20 @@ Options:
                      passed to sbatch as #SBATCH lines (with --slurm)
   --cpus-per-task N  CPUs of each array task, also its --threads (with --slurm; default 1)
   -h, --help         this text
-  -- FLAGS           appended to every run's command (e.g. -- --device cuda --save-buffer)
+  -- FLAGS           appended to every run's command (e.g. -- --device cuda --no-save-buffer)
 
-Runs: each run's folder is DIR/<experiment>__<env>__<method>[__<flag-tag>]__s<seed>, e.g.
-quick__Hopper-v4__ddpgpp__propensity__s1 (its --run-name; --exp-name is the experiment). A rerun
-skips finished runs (metrics.csv ends at the total step with an eval return), resumes unfinished
-ones that have a checkpoint (--resume DIR/model.pt; also how a larger --steps extends a run), and
-moves unfinished ones without a checkpoint aside to DIR.stale-TIME before starting them again.
-Each run's stdout and stderr go to its folder's run.log (appended on resume). Ctrl-C or SIGTERM
-stops every run cleanly with a checkpoint; run the same command again to go on.
+Python: $PYTHON if set, else the active venv's or conda env's python, else .venv/bin/python in this
+checkout, else python3; made an absolute path (also in the SLURM script).
+
+Runs: each seed's folder is DIR/<experiment>__<env>__<method>[__<flag-tag>]__s<seed>, e.g.
+quick__Hopper-v4__ddpgpp__propensity__s1 (--run-name ...__s{seed}; --exp-name is the experiment).
+A rerun skips finished seeds (metrics.csv ends at the total step with an eval return), resumes
+unfinished ones that have a checkpoint (--resume DIR/model.pt; also how a larger --steps extends a
+run), and moves unfinished ones without a checkpoint aside to DIR.stale-TIME before starting them
+again. The seeds of a process that are in the same state (new, or a checkpoint at the same step)
+go on together; the others follow in turn. Each process's stdout and stderr go to the run.log of
+each of its seeds' folders (appended on resume). Ctrl-C or SIGTERM stops every run cleanly with a
+checkpoint; run the same command again to go on.
 With --slurm each array task does the same skip/resume itself, then execs python; a task gets
 SIGTERM 300 s before its time limit (#SBATCH --signal=B:TERM@300) and checkpoints; a preempted
 task is requeued (#SBATCH --requeue) and resumes; after a time limit, submit again to go on.
@@ -71,7 +91,7 @@ die() { echo "run.sh: error: $*" >&2; exit 1; }
 # ---------------------------------------------------------------------------------------------
 # The experiments, as data: one or more lines each of
 #   name  seeds  steps (paper: the per-env budget)  envs ... | methods ...
-# a method is an algorithm file, or file:--flag[=value] (the flag also names the run)
+# a method is an algorithm file, or file:--flag[=value][,--flag[=value]...] (the flags also name the run)
 # ---------------------------------------------------------------------------------------------
 GRIDS="
 table1      10  paper    HalfCheetah Walker2d Hopper Humanoid Ant Swimmer | ddpg td3 ddpgpp
@@ -81,6 +101,8 @@ adroit      10  3000000  AdroitHandDoor-v1 | td3 ddpgpp
 ablation    10  paper    Hopper | ddpgpp ddpgpp:--policy-frequency=2 ddpgpp:--policy-noise=0.2 ddpgpp:--no-actor-min-q ddpgpp:--propensity
 quick       3   100000   Hopper HalfCheetah | ddpg td3 ddpgpp
 quick       3   100000   Hopper | ddpgpp:--propensity
+mid         3   300000   HalfCheetah Walker2d | ddpg td3 ddpgpp
+mid         3   100000   HalfCheetah | ddpgpp:--learning-rate=1e-3 ddpgpp:--exploration-noise=0.1 ddpgpp:--learning-rate=1e-3,--exploration-noise=0.1
 smoke       2   2000     Pendulum-v1 | ddpgpp
 "
 
@@ -92,17 +114,17 @@ paper_settings() {
 }
 
 # Options
-EXPERIMENT="" SEEDS="" STEPS="" ENV_ID="" ENV_VERSION=4 JOBS=1 JOBS_SET="" OUT=runs DRY_RUN="" SLURM=""
+EXPERIMENT="" SEEDS="" STEPS="" ENV_ID="" ENV_VERSION=4 JOBS=1 JOBS_SET="" PACK=4 OUT=runs DRY_RUN="" SLURM=""
 PARTITION="" TIME="" MEM="" ACCOUNT="" CPUS=1 EXTRA=()
 parse_options() {
   while (($#)); do
     case $1 in
       -h|--help) usage; exit 0 ;;
-      --seeds|--steps|--env|--env-version|--jobs|--output-dir|--partition|--time|--mem|--account|--cpus-per-task)
+      --seeds|--steps|--env|--env-version|--jobs|--seeds-per-process|--output-dir|--partition|--time|--mem|--account|--cpus-per-task)
         (($# >= 2)) || die "$1 needs a value"
         case $1 in
           --seeds) SEEDS=$2 ;; --steps) STEPS=$2 ;; --env) ENV_ID=$2 ;; --env-version) ENV_VERSION=$2 ;;
-          --jobs) JOBS=$2 JOBS_SET=1 ;; --output-dir) OUT=$2 ;; --partition) PARTITION=$2 ;;
+          --jobs) JOBS=$2 JOBS_SET=1 ;; --seeds-per-process) PACK=$2 ;; --output-dir) OUT=$2 ;; --partition) PARTITION=$2 ;;
           --time) TIME=$2 ;; --mem) MEM=$2 ;; --account) ACCOUNT=$2 ;; --cpus-per-task) CPUS=$2 ;;
         esac
         shift ;;
@@ -116,8 +138,8 @@ parse_options() {
   done
   [[ -n $EXPERIMENT ]] || { usage >&2; exit 1; }
   local n
-  for n in "$SEEDS" "$STEPS" "$JOBS" "$CPUS"; do
-    [[ -z $n || $n =~ ^[1-9][0-9]*$ ]] || die "--seeds, --steps, --jobs and --cpus-per-task take positive integers, got $n"
+  for n in "$SEEDS" "$STEPS" "$JOBS" "$PACK" "$CPUS"; do
+    [[ -z $n || $n =~ ^[1-9][0-9]*$ ]] || die "--seeds, --steps, --jobs, --seeds-per-process and --cpus-per-task take positive integers, got $n"
   done
   [[ $ENV_VERSION == 4 || $ENV_VERSION == 5 ]] || die "--env-version must be 4 or 5, got $ENV_VERSION"
   grep -q "^$EXPERIMENT " <<<"$GRIDS" || die "unknown experiment $EXPERIMENT (see --help)"
@@ -125,20 +147,22 @@ parse_options() {
 }
 
 # ---------------------------------------------------------------------------------------------
-# The grid: fills DIRS, TOTALS and CMDS (each a shell-quoted command) for $EXPERIMENT
+# The grid: fills TEMPLATES (each process's run folder, {seed} for the seed), TOTALS, FIRSTS and COUNTS
+# (its seeds) and CMDS (its shell-quoted command, without the seed flags) for $EXPERIMENT
 # ---------------------------------------------------------------------------------------------
-DIRS=() TOTALS=() CMDS=()
+TEMPLATES=() TOTALS=() FIRSTS=() COUNTS=() CMDS=()
 build_grid() {
-  local threads=$CPUS cpus exp seeds steps rest env method algo flag name seed total tenth eval_every quoted
+  local threads=$CPUS cpus exp seeds steps rest env method algo flags name first total tenth eval_every quoted
   local paper_learning_starts paper_steps paper_learning_rate
   cpus=$(nproc 2>/dev/null || getconf _NPROCESSORS_ONLN)
   [[ -n $SLURM ]] || threads=$((cpus / JOBS > 0 ? cpus / JOBS : 1))
-  local -a envs methods cmd
+  local -a envs methods cmd method_flags
   while read -r exp seeds steps rest; do
     [[ $exp == "$EXPERIMENT" ]] || continue
     read -ra envs <<<"${ENV_ID:-${rest%%|*}}"
     read -ra methods <<<"${rest#*|}"
-    for seed in $(seq "${SEEDS:-$seeds}"); do
+    seeds=${SEEDS:-$seeds}
+    for ((first = 1; first <= seeds; first += PACK)); do
       for env in "${envs[@]}"; do
         [[ $env == *-v[0-9]* ]] || env=$env-v$ENV_VERSION
         paper_settings "$env"
@@ -147,17 +171,19 @@ build_grid() {
         tenth=$((total / 10 > 0 ? total / 10 : 1))
         eval_every=$((tenth < 5000 ? tenth : 5000))
         for method in "${methods[@]}"; do
-          algo=${method%%:*} flag=${method#"$algo"} flag=${flag#:}
-          name=${EXPERIMENT}__${env}__${algo}${flag:+__${flag#--}}__s${seed}
-          name=${name//=/-}
-          cmd=("$PY" "$KIT/$algo.py" --env "$env" --seed "$seed" --total-timesteps "$total"
+          algo=${method%%:*} flags=${method#"$algo"} flags=${flags#:}
+          IFS=, read -ra method_flags <<<"$flags"
+          name=${EXPERIMENT}__${env}__${algo}${flags:+__${flags//--/}}__s{seed}
+          name=${name//=/-} name=${name//,/__}
+          cmd=("$PY" "$KIT/$algo.py" --env "$env" --total-timesteps "$total"
             --learning-starts $((tenth < paper_learning_starts ? tenth : paper_learning_starts))
             --eval-every "$eval_every" --log-every $((eval_every < 1000 ? eval_every : 1000))
             --checkpoint-every $((tenth < 50000 ? tenth : 50000)) --threads "$threads"
-            --exp-name "$EXPERIMENT" --run-name "$name" --output-dir "$OUT"
-            ${paper_learning_rate:+--learning-rate "$paper_learning_rate"} ${flag:+"$flag"} "${EXTRA[@]}")
+            --exp-name "$EXPERIMENT" --output-dir "$OUT"
+            ${paper_learning_rate:+--learning-rate "$paper_learning_rate"} "${method_flags[@]}" "${EXTRA[@]}")
           printf -v quoted '%q ' "${cmd[@]}"
-          DIRS+=("$OUT/$name") TOTALS+=("$total") CMDS+=("$quoted")
+          TEMPLATES+=("$OUT/$name") TOTALS+=("$total") FIRSTS+=("$first")
+          COUNTS+=($((seeds - first + 1 < PACK ? seeds - first + 1 : PACK))) CMDS+=("$quoted")
         done
       done
     done
@@ -165,7 +191,8 @@ build_grid() {
 }
 
 # ---------------------------------------------------------------------------------------------
-# One run: its state, and its launch (also written into the SLURM script, so keep them plain)
+# One process of the grid: its seeds' states, and their launch (also written into the SLURM script,
+# so keep them plain)
 # ---------------------------------------------------------------------------------------------
 # finished (metrics.csv ends at step TOTAL with an eval return), resume (a checkpoint), stale, new
 run_state() {
@@ -181,58 +208,96 @@ run_state() {
   fi
 }
 
-# launch DIR TOTAL COMMAND...: skip, resume or restart the run, then exec it, logging to DIR/run.log
-launch() {
-  local dir=$1 total=$2
-  shift 2
-  case $(run_state "$dir" "$total") in
-    finished) echo "skip $dir: finished"; exit 0 ;;
-    resume) echo "resume $dir"; set -- "$@" --resume "$dir/model.pt" ;;
-    stale) echo "move aside $dir: unfinished, no checkpoint"; mv "$dir" "$dir.stale-$(date +%Y%m%d-%H%M%S)" ;;
-  esac
-  mkdir -p "$dir"
-  exec "$@" >>"$dir/run.log" 2>&1
+# launch_pack TOTAL TEMPLATE FIRST COUNT COMMAND...: seeds FIRST..FIRST+COUNT-1 of one grid cell (TEMPLATE
+# is their run folder, {seed} for the seed): skip the finished ones, move the stale ones aside, then run
+# each group of consecutive seeds in the same state (new, or a checkpoint at the same step) as one
+# process, its output in each of its seeds' run.log. With DRY_RUN set, print what it would do.
+launch_pack() {
+  local total=$1 template=$2 first=$3 count=$4 i j dir stopping="" child rc=0
+  shift 4
+  local -a states=() resumes=() steps=() logs=() group
+  for ((i = 0; i < count; i++)); do
+    dir=${template//\{seed\}/$((first + i))}
+    states[i]=$(run_state "$dir" "$total")
+    case ${states[i]} in
+      finished) echo "# skip $dir: finished" ;;
+      resume) resumes+=("$i") ;;
+      stale) echo "# move aside $dir: unfinished, no checkpoint"
+             [[ -n $DRY_RUN ]] || mv "$dir" "$dir.stale-$(date +%Y%m%d-%H%M%S)"; states[i]=new ;;
+    esac
+  done
+  if ((${#resumes[@]} > 1)); then  # seeds resume together only from checkpoints at one step
+    for i in "${resumes[@]}"; do steps+=("${template//\{seed\}/$((first + i))}/model.pt"); done
+    read -ra steps < <("$1" -c 'import sys, torch
+print(*(torch.load(p, map_location="cpu", weights_only=False)["step"] for p in sys.argv[1:]))' "${steps[@]}" 2>/dev/null) || true
+    for i in "${!resumes[@]}"; do states[resumes[i]]=resume@${steps[i]:-$i}; done
+  fi
+  trap 'stopping=1; [[ -n ${child:-} ]] && kill -TERM "$child" 2>/dev/null' TERM
+  for ((i = 0; i < count && ! ${#stopping}; i = j)); do
+    for ((j = i + 1; j < count; j++)); do [[ ${states[j]} == "${states[i]}" ]] || break; done
+    [[ ${states[i]} == finished ]] && continue
+    group=("$@" --seed $((first + i)) --num-seeds $((j - i)) --run-name "${template##*/}")
+    [[ ${states[i]} == resume* ]] && group+=(--resume "$template/model.pt")
+    if [[ -n $DRY_RUN ]]; then
+      [[ ${states[i]} == resume* ]] && echo "# resume ${template//\{seed\}/$((first + i))-$((first + j - 1))}"
+      printf '%q ' "${group[@]}"; echo; continue
+    fi
+    logs=()
+    for ((dir = first + i; dir < first + j; dir++)); do mkdir -p "${template//\{seed\}/$dir}"; logs+=("${template//\{seed\}/$dir}/run.log"); done
+    "${group[@]}" > >(tee -ia "${logs[@]}" >/dev/null) 2>&1 &
+    child=$!
+    wait "$child" && rc=0 || rc=$?
+    while kill -0 "$child" 2>/dev/null; do wait "$child" && rc=0 || rc=$?; done  # a TERM interrupted the wait
+    child=""
+    ((rc == 0)) || break
+  done
+  return "$rc"
 }
 
 # ---------------------------------------------------------------------------------------------
 # The three ways to run a grid: print it, run it here, submit it to SLURM
 # ---------------------------------------------------------------------------------------------
 print_grid() {
-  local i
-  for i in "${!DIRS[@]}"; do
-    case $(run_state "${DIRS[i]}" "${TOTALS[i]}") in
-      finished) echo "# skip ${DIRS[i]}: finished" ;;
-      resume) echo "# resume ${DIRS[i]}"; echo "${CMDS[i]}--resume $(printf '%q' "${DIRS[i]}/model.pt")" ;;
-      stale) echo "# move aside ${DIRS[i]}: unfinished, no checkpoint"; echo "${CMDS[i]}" ;;
-      new) echo "${CMDS[i]}" ;;
-    esac
+  local i cmd
+  for i in "${!TEMPLATES[@]}"; do
+    eval "cmd=(${CMDS[i]})"
+    launch_pack "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}" "${cmd[@]}"
   done
 }
 
+# unfinished TOTAL TEMPLATE FIRST COUNT: how many of these seeds are not finished
+unfinished() {
+  local n=0 seed
+  for ((seed = $3; seed < $3 + $4; seed++)); do [[ $(run_state "${2//\{seed\}/$seed}" "$1") == finished ]] || n=$((n + 1)); done
+  echo "$n"
+}
+
 run_local() {
-  local i n=${#DIRS[@]} running=0 failed=0 skipped=0 state
+  local i n=${#TEMPLATES[@]} seeds=0 running=0 failed=0 ran=0 todo
   local -a pids=() cmd
   local again="stopped: the runs checkpointed; run the same command again to go on"
   trap 'wait; echo "$again"; exit 130' INT                                 # the runs got Ctrl-C too
   trap 'kill -TERM "${pids[@]}" 2>/dev/null; wait; echo "$again"; exit 143' TERM
-  for i in "${!DIRS[@]}"; do
-    state=$(run_state "${DIRS[i]}" "${TOTALS[i]}")
-    if [[ $state == finished ]]; then skipped=$((skipped + 1)); continue; fi
+  declare -A todo_of=()
+  for i in "${!TEMPLATES[@]}"; do
+    seeds=$((seeds + COUNTS[i]))
+    todo=$(unfinished "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}")
+    ((todo > 0)) || continue
     if ((running >= JOBS)); then wait -n || failed=$((failed + 1)); running=$((running - 1)); fi
     eval "cmd=(${CMDS[i]})"
-    (launch "${DIRS[i]}" "${TOTALS[i]}" "${cmd[@]}" >/dev/null) &
-    pids+=($!) running=$((running + 1))
-    echo "[$((i + 1))/$n] $(date +%H:%M:%S) $state: ${DIRS[i]} (log: run.log)"
+    (launch_pack "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}" "${cmd[@]}" >/dev/null) &
+    pids+=($!) running=$((running + 1)) ran=$((ran + todo))
+    echo "[$((i + 1))/$n] $(date +%H:%M:%S) ${TEMPLATES[i]}, seeds ${FIRSTS[i]}-$((FIRSTS[i] + COUNTS[i] - 1)): $todo to run (log: run.log)"
   done
   while ((running > 0)); do wait -n || failed=$((failed + 1)); running=$((running - 1)); done
-  echo "$EXPERIMENT: $n runs: $skipped finished before, $((n - skipped - failed)) ran, $failed failed or stopped (see their run.log)"
+  echo "$EXPERIMENT: $seeds runs in $n processes: $((seeds - ran)) finished before, $ran started, $failed processes failed or stopped (see their run.log)"
   ((failed == 0))
 }
 
 slurm_script() {
-  local i n=${#DIRS[@]} option
+  local i n=${#TEMPLATES[@]} option
   echo "#!/usr/bin/env bash"
-  echo "# run.sh $EXPERIMENT: $n runs, one per array task"
+  echo "# run.sh $EXPERIMENT: $n array tasks, one process of up to $PACK seeds each"
   echo "#SBATCH --job-name=ddpgpp-$EXPERIMENT"
   echo "#SBATCH --array=0-$((n - 1))${JOBS_SET:+%$JOBS}"
   echo "#SBATCH --cpus-per-task=$CPUS"
@@ -243,11 +308,12 @@ slurm_script() {
     [[ -z ${option#*=} ]] || echo "#SBATCH --$option"
   done
   echo "set -euo pipefail"
-  declare -f run_state launch
+  echo "DRY_RUN="
+  declare -f run_state launch_pack
   # shellcheck disable=SC2016  # expanded by the array task
   echo 'case $SLURM_ARRAY_TASK_ID in'
-  for i in "${!DIRS[@]}"; do
-    echo "  $i) launch $(printf '%q %q' "${DIRS[i]}" "${TOTALS[i]}") ${CMDS[i]};;"
+  for i in "${!TEMPLATES[@]}"; do
+    echo "  $i) launch_pack $(printf '%q %q %q %q' "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}") ${CMDS[i]};;"
   done
   # shellcheck disable=SC2016
   echo '  *) echo "no run for array task $SLURM_ARRAY_TASK_ID" >&2; exit 1 ;;'
@@ -261,7 +327,7 @@ submit_slurm() {
   script=$OUT/sbatch-$EXPERIMENT-$(date +%Y%m%d-%H%M%S).sh
   slurm_script >"$script"
   job=$(sbatch --parsable "$script")
-  echo "submitted array job ${job%%;*} ($script): ${#DIRS[@]} runs, logs in $OUT/*/run.log"
+  echo "submitted array job ${job%%;*} ($script): ${#TEMPLATES[@]} tasks, logs in $OUT/*/run.log"
 }
 
 # The speed benchmark: steps per second after learning starts (median of --runs short in-process
