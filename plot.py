@@ -5,10 +5,15 @@
 Reads DIR/*/config.json and metrics.csv, groups the runs by experiment (--exp-name), env and method
 (from the run name <experiment>__<env>__<method...>__s<seed>, else the algorithm), and writes for
 each experiment results/<experiment>.md (final deterministic eval return and mean training return
-over the last 10 % of steps, mean +- population std over seeds, next to the paper's numbers) and
-results/<experiment>.png (eval-return curves, mean +- std over seeds; propensity accuracy and mean
-beta where there are propensity runs; success rate where the env reports one). Partial sweeps
-work: the tables hold the finished runs and say which runs are unfinished or missing.
+over the last 10 % of steps, mean +- population std over seeds and each seed's value, next to the
+paper's numbers) and results/<experiment>.png (eval-return curves, mean +- std over seeds;
+propensity accuracy and mean beta where there are propensity runs; success rate where the env
+reports one). Partial sweeps work: the tables hold the finished runs and say which runs are
+unfinished or missing.
+Budgets: where an env has runs of several budgets (--total-timesteps), there is one table set (and
+one eval-return panel per env) per budget B, largest first: the envs with runs of B, and every
+method with runs of at least B there; a longer run counts as its first B steps (its rows up to
+step B), marked with a dagger. Otherwise one table set, the steps column giving each env's budget.
 Needs numpy; matplotlib only for the PNG.
 """
 import argparse
@@ -67,6 +72,12 @@ def read_metrics(path):
     return {c: np.array([float(r[c]) if r.get(c) not in (None, "") else math.nan for r in rows]) for c in columns}
 
 
+def reached(metrics, total):
+    """Whether metrics.csv ends at step `total` with an eval return there."""
+    steps, evals = metrics["step"], metrics.get("eval_return", np.array([]))
+    return len(steps) > 0 and steps[-1] == total and not math.isnan(evals[-1])
+
+
 def load_runs(runs_dir):
     """One dict per run folder; the folders run.sh moved aside (.stale-*) are left out."""
     runs, problems = [], []
@@ -85,12 +96,33 @@ def load_runs(runs_dir):
         parts = folder.name.split("__")
         matches = len(parts) >= 4 and parts[0] == exp and parts[1] == args["env"] and parts[-1] == f"s{args['seed']}"
         label = " ".join(parts[2:-1]) if matches else config["algo"]
-        steps, evals = metrics["step"], metrics.get("eval_return", np.array([]))
-        finished = len(steps) > 0 and steps[-1] == args["total_timesteps"] and not math.isnan(evals[-1])
+        steps = metrics["step"]
         runs.append({"name": folder.name, "exp": exp, "env": args["env"], "label": label, "seed": args["seed"],
-                     "total": args["total_timesteps"], "metrics": metrics, "finished": finished,
-                     "step": int(steps[-1]) if len(steps) else 0})
+                     "total": args["total_timesteps"], "metrics": metrics, "cut": False,
+                     "finished": reached(metrics, args["total_timesteps"]), "step": int(steps[-1]) if len(steps) else 0})
     return runs, problems
+
+
+def at_budget(run, budget):
+    """The run as a run of `budget` steps: a longer run cut to its rows up to step `budget` (the same
+    computation as a run of that budget), finished if it has an eval at that step; cut: True."""
+    if run["total"] == budget:
+        return run
+    keep = run["metrics"]["step"] <= budget
+    metrics = {column: values[keep] for column, values in run["metrics"].items()}
+    return {**run, "metrics": metrics, "total": budget, "cut": True, "finished": reached(metrics, budget)}
+
+
+def table_sets(runs):
+    """The budgets of the tables: a list of {env: budget} (the rows of one table set). One set when
+    every env has a single budget; else one per budget, largest first, of the envs with runs of it."""
+    budgets = defaultdict(set)
+    for r in runs:
+        budgets[r["env"]].add(r["total"])
+    envs = sorted(budgets, key=env_key)
+    if all(len(b) == 1 for b in budgets.values()):
+        return [{env: max(budgets[env]) for env in envs}]
+    return [{env: b for env in envs if b in budgets[env]} for b in sorted(set().union(*budgets.values()), reverse=True)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -111,65 +143,118 @@ def late_train_return(run):
 
 
 def summary(values, scale=1.0):
-    """'mean ± std (n=k)' of the finite values, population std; '–' when there are none."""
+    """'mean ± std (n=k): v1, v2, ...' of the finite values (given in seed order), population std
+    (ddof=0); the values as integers, or with 1 decimal where all are below 100 in size; '–' when
+    there are none."""
     values = np.array([v * scale for v in values if not math.isnan(v)])
-    return f"{values.mean():.1f} ± {values.std():.1f} (n={len(values)})" if len(values) else "–"
+    if not len(values):
+        return "–"
+    decimals = 1 if np.abs(values).max() < 100 else 0
+    each = ", ".join(f"{v:.{decimals}f}" for v in values)
+    return f"{values.mean():.1f} ± {values.std():.1f} (n={len(values)}): {each}"
 
 
-def table(title, text, envs, labels, cells, paper=None):
-    """A markdown table: one row per env, one column per method, the paper's number next to it."""
+def table(title, text, envs, labels, cells, paper=None, footnote=None):
+    """A markdown table: one row per env, one column per method, the paper's number next to it;
+    `footnote` under it where a cell has a dagger."""
     paper = paper or {}
     columns = []
     for label in labels:
         columns.append(label)
         if any((base(env), label) in paper for env in envs):
             columns.append(f"paper ({label})")
-    lines = [f"## {title}", "", text, "", "| env | steps | " + " | ".join(columns) + " |",
-             "|" + "---|" * (len(columns) + 2)]
+    rows = []
     for env, steps in envs.items():
         row = []
         for label in labels:
             row.append(cells(env, label))
             if f"paper ({label})" in columns:
                 row.append(str(paper.get((base(env), label), "")))
-        lines.append(f"| {env} | {steps} | " + " | ".join(row) + " |")
+        rows.append(f"| {env} | {steps} | " + " | ".join(row) + " |")
+    lines = [f"## {title}", "", text, "", "| env | steps | " + " | ".join(columns) + " |",
+             "|" + "---|" * (len(columns) + 2)] + rows
+    if footnote and any("†" in row for row in rows):
+        lines += ["", footnote]
     return lines + [""]
+
+
+def grid(runs, envs):
+    """The runs of one table set (envs: {env: budget}) per (env, label), in seed order: each env's
+    runs of at least its budget, cut at it; and the labels that have runs there."""
+    cells = defaultdict(list)
+    for r in sorted(runs, key=lambda r: r["seed"]):
+        if r["env"] in envs and r["total"] >= envs[r["env"]]:
+            cells[r["env"], r["label"]].append(at_budget(r, envs[r["env"]]))
+    return cells, sorted({label for _, label in cells}, key=label_key)
+
+
+def missing(runs, envs, cells, labels, suffix):
+    """Notes on the seeds that a (env, label) of the table set lacks: the seeds of the set's own runs
+    (those of exactly an env's budget) that have no run folder of at least that budget; and on the
+    longer runs that went past the budget without an eval at it."""
+    seeds = {r["seed"] for r in runs if envs.get(r["env"]) == r["total"]}
+    notes = [f"no eval at step {r['total']}: {r['name']}" for here in cells.values() for r in here
+             if r["cut"] and r["step"] >= r["total"] and not r["finished"]]
+    for env in envs:
+        for label in labels:
+            have = {r["seed"] for r in cells.get((env, label), [])}
+            if have and seeds - have:
+                notes.append(f"missing: {env} {label} seeds {', '.join(map(str, sorted(seeds - have)))}{suffix}")
+    return notes
+
+
+def tables(runs, envs, budget=None):
+    """The tables of one table set (envs: {env: budget}); `budget`: the set's, for the titles and
+    footnotes, None where there is a single set."""
+    cells, labels = grid(runs, envs)
+    done = {key: [r for r in here if r["finished"]] for key, here in cells.items()}
+    at = f", {budget} steps" if budget else ""
+
+    footnote = (f"† the first {budget} steps of the longer runs (same flags and code, so the same computation as "
+                f"a run of {budget} steps): their rows of metrics.csv up to step {budget}." if budget else None)
+
+    def cell(value, scale=1.0):
+        """A cell: the summary of value(run) over the finished runs, a dagger if a longer run is cut."""
+        def text(env, label):
+            here = done.get((env, label), [])
+            values = summary([value(r) for r in here], scale)
+            return values + " †" if values != "–" and any(r["cut"] for r in here) else values
+        return text
+
+    lines = table(f"Final evaluation return{at}",
+                  "Deterministic evaluation return at the end of training (eval_return of the last row of "
+                  "metrics.csv). Paper: Table 1 (10 seeds, 10M steps, Hopper 3M; Humanoid with propensity: its propensity table), "
+                  "comparable only at that budget.",
+                  envs, labels, cell(lambda r: final(r, "eval_return")), PAPER_RETURN, footnote)
+    lines += table(f"Training return, last 10 % of steps{at}",
+                   "Mean return of the training episodes (with exploration noise) that ended in the last 10 % of "
+                   "steps, rows weighted by train_episodes: what CleanRL reports.",
+                   envs, labels, cell(late_train_return), footnote=footnote)
+    if any(not math.isnan(final(r, "eval_success")) for here in cells.values() for r in here):
+        lines += table(f"Final success rate (%){at}", "Share of the final evaluation episodes that succeeded. "
+                       "Paper: ADROIT door success rate.", envs, labels,
+                       cell(lambda r: final(r, "eval_success"), 100.0), PAPER_SUCCESS, footnote)
+    return lines, missing(runs, envs, cells, labels, f" ({budget} steps)" if budget else "")
 
 
 def report(exp, runs, runs_dir):
     """The .md text of one experiment, and its notes on unfinished and missing runs."""
-    envs = {env: max(r["total"] for r in runs if r["env"] == env) for env in sorted({r["env"] for r in runs}, key=env_key)}
-    labels = sorted({r["label"] for r in runs}, key=label_key)
-    done = defaultdict(list)
-    for r in runs:
-        if r["finished"]:
-            done[r["env"], r["label"]].append(r)
+    sets = table_sets(runs)
     seeds = sorted({r["seed"] for r in runs})
-    notes = [f"unfinished: {r['name']} at step {r['step']} of {r['total']}" for r in runs if not r["finished"]]
-    for env in envs:
-        for label in labels:
-            have = {r["seed"] for r in runs if r["env"] == env and r["label"] == label}
-            if have and set(seeds) - have:
-                notes.append(f"missing: {env} {label} seeds {', '.join(map(str, sorted(set(seeds) - have)))}")
-
-    def cells(column, scale=1.0):
-        return lambda env, label: summary([final(r, column) for r in done[env, label]], scale)
-
     finished = sum(r["finished"] for r in runs)
     lines = [f"# {exp}", "", f"{len(runs)} runs in `{runs_dir}` ({finished} finished), seeds {', '.join(map(str, seeds))}; "
-             "budget: the steps column. Cells are mean ± population std over the finished seeds, n = seeds.", ""]
-    lines += table("Final evaluation return",
-                   "Deterministic evaluation return at the end of training (eval_return of the last row of "
-                   "metrics.csv). Paper: Table 1 (10 seeds, 10M steps, Hopper 3M; Humanoid with propensity: its propensity table), "
-                   "comparable only at that budget.",
-                   envs, labels, cells("eval_return"), PAPER_RETURN)
-    lines += table("Training return, last 10 % of steps",
-                   "Mean return of the training episodes (with exploration noise) that ended in the last 10 % of "
-                   "steps, rows weighted by train_episodes: what CleanRL reports.",
-                   envs, labels, lambda env, label: summary([late_train_return(r) for r in done[env, label]]))
-    if any(not math.isnan(final(r, "eval_success")) for r in runs):
-        lines += table("Final success rate (%)", "Share of the final evaluation episodes that succeeded. "
-                       "Paper: ADROIT door success rate.", envs, labels, cells("eval_success", 100.0), PAPER_SUCCESS)
+             "budget: the steps column. Cells are mean ± population std (numpy's default, ddof=0) over the finished "
+             "seeds, n = seeds, then each finished seed's value in seed order (integers; 1 decimal where all are "
+             "below 100 in size).", ""]
+    if len(sets) > 1:
+        lines[-2] += (" One table set per budget, largest first; a run of a larger budget that has reached a "
+                      "table's budget counts there with its values at that step (†).")
+    notes = [f"unfinished: {r['name']} at step {r['step']} of {r['total']}" for r in runs if not r["finished"]]
+    # one table set per budget (or a single one), each with its notes on missing seeds
+    for envs in sets:
+        more, missing_notes = tables(runs, envs, max(envs.values()) if len(sets) > 1 else None)
+        lines += more
+        notes += missing_notes
     lines += ["## Unfinished and missing runs", ""] + ([f"- {note}" for note in notes] or ["none"]) + [""]
     return "\n".join(lines), notes
 
@@ -197,10 +282,16 @@ def plot(exp, runs, path):
     except ImportError:
         print(f"plot.py: matplotlib is not installed, so no {path} (pip install matplotlib)", file=sys.stderr)
         return False
+    sets = table_sets(runs)
     panels = []
     for env in sorted({r["env"] for r in runs}, key=env_key):
         here = [r for r in runs if r["env"] == env]
-        panels.append((env, "eval return", "eval_return", 1.0, here))
+        # eval return: one panel per budget of the env (one per table set), the longer runs cut at it
+        for envs in sets:
+            if env in envs:
+                cut = [at_budget(r, envs[env]) for r in here if r["total"] >= envs[env]]
+                name = f"{env}, {envs[env]} steps" if len(sets) > 1 else env
+                panels.append((name, "eval return", "eval_return", 1.0, cut))
         if any(np.isfinite(r["metrics"].get("eval_success", [np.nan])).any() for r in here):
             panels.append((env, "eval success rate (%)", "eval_success", 100.0, here))
         with_propensity = [r for r in here if np.isfinite(r["metrics"].get("propensity_accuracy", [np.nan])).any()]
@@ -227,7 +318,7 @@ def plot(exp, runs, path):
         ax.legend(fontsize=8)
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
-    fig.suptitle(f"{exp}: mean ± std over seeds")
+    fig.suptitle(f"{exp}: mean ± std over seeds" + ("; longer runs cut at a panel's budget" if len(sets) > 1 else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -649,9 +649,9 @@ class Runs:
                     writer.add_scalar(key, value, step)
             for run in self.wandb[k:k + 1]:
                 run.log(scalars, step=step)
-            for key in ("critic_loss", "actor_loss", "q_mean"):
-                if key in row and not math.isfinite(row[key]):
-                    self.end(k, f"non-finite {key} in steps {self.interval_step + 1}-{step}")
+            bad = [key for key in ("critic_loss", "actor_loss", "q_mean") if key in row and not math.isfinite(row[key])]
+            if bad:
+                self.end(k, f"non-finite {bad[0]} in steps {self.interval_step + 1}-{step}")
         eta = (self.args.total_timesteps - step) / max(sps, 1e-9)
         on = self.training()
         print(f"{step}/{self.args.total_timesteps} | {sps:.0f} SPS" + (f" x {len(on)} seeds" if len(self.seeds) > 1 else "")

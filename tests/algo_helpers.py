@@ -1,5 +1,6 @@
 """Shared helpers of the algorithm tests: short in-process runs of main(), stand-in networks
-whose outputs the tests control, and a tiny gymnasium env whose observations encode the step."""
+whose outputs the tests control, and a tiny gymnasium env whose observations encode the step.
+Tensors of the algorithm carry a leading seed axis: (seeds, batch, ...)."""
 import csv
 from pathlib import Path
 
@@ -42,7 +43,8 @@ def error_of(module, argv):
 # Stand-in networks with the interface of Actor and Critic
 # ---------------------------------------------------------------------------------------------
 class ClipActor(nn.Module):
-    """mu(x) = the first act_dim entries of x, clipped to [low, high]; Actor's low/high/scale buffers."""
+    """mu(x) = the first act_dim entries of x, clipped to [low, high]; Actor's low/high/scale buffers.
+    Works on any leading axes, (seeds, batch, obs_dim) among them."""
 
     def __init__(self, low, high):
         super().__init__()
@@ -51,12 +53,12 @@ class ClipActor(nn.Module):
         self.register_buffer("scale", (self.high - self.low) / 2)
 
     def forward(self, obs):
-        return torch.maximum(torch.minimum(obs[:, :len(self.low)], self.high), self.low)
+        return torch.maximum(torch.minimum(obs[..., :len(self.low)], self.high), self.low)
 
 
 class LinearCritic(nn.Module):
-    """Q_i(x, u) = x . A_i + u . C_i + d_i for heads i = 1..n, returned (n, batch) like Critic
-    (first=k: heads 1..k only); remembers every action it was evaluated at."""
+    """Q_i(x, u) = x . A_i + u . C_i + d_i for heads i = 1..n, the same for every seed, returned
+    (seeds, n, batch) like Critic (first=k: heads 1..k only); remembers every action it was evaluated at."""
 
     def __init__(self, A, C, d):
         super().__init__()
@@ -64,12 +66,13 @@ class LinearCritic(nn.Module):
         self.actions = []
 
     def heads(self, obs, action):
-        """All n heads, (n, batch), without recording: the tests' own computation of Q."""
-        return torch.einsum("bo,no->nb", obs, self.A) + torch.einsum("ba,na->nb", action, self.C) + self.d[:, None]
+        """All n heads, (seeds, n, batch), without recording: the tests' own computation of Q."""
+        return (torch.einsum("sbo,no->snb", obs, self.A) + torch.einsum("sba,na->snb", action, self.C)
+                + self.d[:, None])
 
     def forward(self, obs, action, first=None):
         self.actions.append(action.detach().clone())
-        return self.heads(obs, action)[:first]
+        return self.heads(obs, action)[:, :first]
 
 
 def linear_critic(n, obs_dim, act_dim, seed=0):
@@ -80,19 +83,27 @@ def linear_critic(n, obs_dim, act_dim, seed=0):
     return LinearCritic(A, C, torch.arange(n, dtype=torch.float32))
 
 
-def make_batch(module, n, obs_dim, act_dim, seed=0, dones=None):
-    """A module.Batch of n random transitions, half of them terminal unless `dones` is given."""
+def make_batch(module, n, obs_dim, act_dim, seed=0, dones=None, seeds=2):
+    """A module.Batch of n random transitions for each of `seeds` seeds, half of them terminal unless
+    `dones` is given."""
     g = torch.Generator().manual_seed(seed)
-    dones = torch.arange(n) % 2 if dones is None else torch.as_tensor(dones)
-    return module.Batch(obs=torch.randn(n, obs_dim, generator=g), actions=torch.rand(n, act_dim, generator=g) * 2 - 1,
-                        rewards=torch.randn(n, generator=g), dones=dones.float(),
-                        next_obs=torch.randn(n, obs_dim, generator=g))
+    dones = (torch.arange(n) + torch.arange(seeds)[:, None]) % 2 if dones is None else torch.as_tensor(dones)
+    return module.Batch(obs=torch.randn(seeds, n, obs_dim, generator=g),
+                        actions=torch.rand(seeds, n, act_dim, generator=g) * 2 - 1,
+                        rewards=torch.randn(seeds, n, generator=g), dones=dones.float().expand(seeds, n),
+                        next_obs=torch.randn(seeds, n, obs_dim, generator=g))
 
 
-def noise_kwargs(module):
-    """The target-noise arguments main passes to td_target, at the file's defaults (none for DDPG)."""
+def generators(n, first=0):
+    """One torch.Generator per seed, seeded first, first + 1, ..."""
+    return [torch.Generator().manual_seed(first + k) for k in range(n)]
+
+
+def noise_kwargs(module, seeds=2):
+    """The target-noise arguments update passes to td_target, at the file's defaults (none for DDPG)."""
     args = module.parse_args([])
-    return {"policy_noise": args.policy_noise, "noise_clip": args.noise_clip} if hasattr(args, "policy_noise") else {}
+    return ({"policy_noise": args.policy_noise, "noise_clip": args.noise_clip, "rngs": generators(seeds)}
+            if hasattr(args, "policy_noise") else {})
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """Each file implements the algorithm its name says: the target y, the actor's objective, the
-delays and Polyak steps of the training loop, the replay buffer and what the loop stores in it."""
+delays and Polyak steps of the training loop, the replay buffer and what the loop stores in it.
+Batches carry a leading seed axis (two seeds here); the networks compute every seed's slice."""
 import copy
 import inspect
 
@@ -7,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from algo_helpers import (FAST, N_CRITICS, TINY_LIMIT, TINY_TERMINAL_AT, ClipActor, linear_critic, load_ckpt,
-                          make_batch, noise_kwargs, register_tiny_env, run_main)
+from algo_helpers import (FAST, N_CRITICS, TINY_LIMIT, TINY_TERMINAL_AT, ClipActor, generators, linear_critic,
+                          load_ckpt, make_batch, noise_kwargs, register_tiny_env, run_main)
 
 OBS, ACT, GAMMA = 3, 2, 0.9
 LOW, HIGH = [-2.0, 0.0], [2.0, 1.0]  # asymmetric bounds, scale (2, 0.5)
@@ -20,8 +21,8 @@ def bootstrap(batch, q_next):
 
 
 def switching(q):
-    """Both heads are the minimum somewhere, so min, Q1 and Q2 give different answers."""
-    return bool((q[0] < q[1]).any() and (q[1] < q[0]).any())
+    """Both heads are the minimum somewhere, so min, Q1 and Q2 give different answers (q: seeds, heads, batch)."""
+    return bool((q[:, 0] < q[:, 1]).any() and (q[:, 1] < q[:, 0]).any())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -33,7 +34,8 @@ def test_ddpg_target_uses_its_single_target_critic_at_the_target_action(ddpg):
     y = ddpg.td_target(batch, actor, critic, GAMMA)
     mu = actor(batch.next_obs)
     assert all(torch.equal(a, mu) for a in critic.actions)
-    assert torch.allclose(y, bootstrap(batch, critic.heads(batch.next_obs, mu)[0]), atol=1e-6)
+    assert y.shape == batch.rewards.shape
+    assert torch.allclose(y, bootstrap(batch, critic.heads(batch.next_obs, mu)[:, 0]), atol=1e-6)
 
 
 def test_td3_target_is_the_min_of_twin_critics_at_the_smoothed_action(td3):
@@ -45,31 +47,32 @@ def test_td3_target_is_the_min_of_twin_critics_at_the_smoothed_action(td3):
     assert not torch.allclose(smoothed, actor(batch.next_obs))
     q = critic.heads(batch.next_obs, smoothed)
     assert switching(q)
-    assert torch.allclose(y, bootstrap(batch, q.min(0).values), atol=1e-6)
+    assert torch.allclose(y, bootstrap(batch, q.min(1).values), atol=1e-6)
 
 
 @pytest.mark.parametrize("policy_noise", [0.2, 5.0])
 def test_td3_target_noise_stays_within_the_clip_and_the_action_bounds(td3, policy_noise):
     """TD3's smoothing noise is N(0, policy_noise) clipped to +-noise_clip, both in units of the
-    action scale, and the smoothed action stays in [low, high]."""
+    action scale, and the smoothed action stays in [low, high]; each seed draws its own noise."""
     n, clip = 4096, 0.5
-    torch.manual_seed(0)
     actor, critic = ClipActor(LOW, HIGH), linear_critic(2, OBS, ACT)
     centre, low, high = (actor.low + actor.high) / 2, actor.low, actor.high
     where = torch.cat([centre.expand(n // 2, -1), high.expand(n // 4, -1), low.expand(n // 4, -1)])
-    batch = make_batch(td3, n, OBS, ACT)._replace(next_obs=torch.cat([where, torch.zeros(n, OBS - ACT)], 1))
-    td3.td_target(batch, actor, critic, GAMMA, policy_noise=policy_noise, noise_clip=clip)
+    batch = make_batch(td3, n, OBS, ACT)._replace(next_obs=torch.cat([where, torch.zeros(n, OBS - ACT)], 1).expand(2, -1, -1))
+    td3.td_target(batch, actor, critic, GAMMA, policy_noise=policy_noise, noise_clip=clip, rngs=generators(2))
     smoothed, mu = critic.actions[-1], actor(batch.next_obs)
     noise = (smoothed - mu) / actor.scale
     assert noise.abs().max() <= clip + 1e-5
     assert (smoothed >= low).all() and (smoothed <= high).all()
-    at_centre, at_high, at_low = noise[:n // 2], noise[n // 2:3 * n // 4], noise[3 * n // 4:]
-    if policy_noise < clip:  # the Gaussian, barely clipped
-        assert torch.allclose(at_centre.std(0), torch.full((ACT,), policy_noise), atol=0.02)
-        assert at_centre.mean(0).abs().max() < 0.02
-    else:  # almost every draw is clipped to exactly +-clip scale
-        assert ((at_centre.abs() - clip).abs() < 1e-5).float().mean() > 0.9
-    assert (at_high <= 0).all() and (at_high < 0).any() and (at_low >= 0).all() and (at_low > 0).any()
+    assert not torch.equal(noise[0], noise[1])
+    for seed_noise in noise:
+        at_centre, at_high, at_low = seed_noise[:n // 2], seed_noise[n // 2:3 * n // 4], seed_noise[3 * n // 4:]
+        if policy_noise < clip:  # the Gaussian, barely clipped
+            assert torch.allclose(at_centre.std(0), torch.full((ACT,), policy_noise), atol=0.02)
+            assert at_centre.mean(0).abs().max() < 0.02
+        else:  # almost every draw is clipped to exactly +-clip scale
+            assert ((at_centre.abs() - clip).abs() < 1e-5).float().mean() > 0.9
+        assert (at_high <= 0).all() and (at_high < 0).any() and (at_low >= 0).all() and (at_low > 0).any()
 
 
 def test_ddpgpp_target_is_the_min_of_twin_critics_at_the_noiseless_target_action(ddpgpp):
@@ -83,7 +86,7 @@ def test_ddpgpp_target_is_the_min_of_twin_critics_at_the_noiseless_target_action
     assert all(torch.equal(a, mu) for a in critic.actions)
     q = critic.heads(batch.next_obs, mu)
     assert switching(q)
-    assert torch.allclose(y, bootstrap(batch, q.min(0).values), atol=1e-6)
+    assert torch.allclose(y, bootstrap(batch, q.min(1).values), atol=1e-6)
 
 
 def test_terminal_transitions_do_not_bootstrap_and_the_others_do(algo):
@@ -92,7 +95,7 @@ def test_terminal_transitions_do_not_bootstrap_and_the_others_do(algo):
     critic = linear_critic(N_CRITICS[algo.ALGO], OBS, ACT)
     y = algo.td_target(batch, actor, critic, GAMMA, **noise_kwargs(algo))
     done = batch.dones == 1
-    q = critic.heads(batch.next_obs, critic.actions[-1]).min(0).values
+    q = critic.heads(batch.next_obs, critic.actions[-1]).min(1).values
     assert done.any() and (~done).any() and (q[~done].abs() > 1e-3).all()
     assert torch.equal(y[done], batch.rewards[done])
     assert torch.allclose(y[~done], bootstrap(batch, q)[~done], atol=1e-6)
@@ -102,25 +105,25 @@ def test_terminal_transitions_do_not_bootstrap_and_the_others_do(algo):
 # The actor's objective
 # ---------------------------------------------------------------------------------------------
 def actor_gradient(loss_fn, action):
-    """The loss at `action` and its gradient with respect to the action."""
+    """Each seed's loss at `action` and the gradient of their sum with respect to the action."""
     action = action.clone().requires_grad_()
     loss = loss_fn(action)
-    return loss, torch.autograd.grad(loss, action)[0]
+    return loss, torch.autograd.grad(loss.sum(), action)[0]
 
 
 def expected_actor(critic, obs, action, weights, use_min):
-    """The tests' own loss -mean(w Q) and its gradient, Q = min over heads or Q1."""
+    """The tests' own loss -mean(w Q) of each seed and its gradient, Q = min over heads or Q1."""
     q = critic.heads(obs, action)
-    head = q.argmin(0) if use_min else torch.zeros(len(obs), dtype=torch.long)
-    chosen = q.gather(0, head[None])[0]
-    return -(weights * chosen).mean(), -(weights[:, None] * critic.C[head]) / len(obs)
+    head = q.argmin(1) if use_min else torch.zeros(obs.shape[:2], dtype=torch.long)
+    chosen = q.gather(1, head[:, None])[:, 0]
+    return -(weights * chosen).mean(-1), -(weights[..., None] * critic.C[head]) / obs.shape[1]
 
 
 @pytest.fixture
 def actor_case():
-    """obs, actions and a two-headed linear critic whose minimum switches between heads."""
+    """obs, actions of two seeds and a two-headed linear critic whose minimum switches between heads."""
     g = torch.Generator().manual_seed(1)
-    obs, actions = torch.randn(64, OBS, generator=g), torch.rand(64, ACT, generator=g) * 2 - 1
+    obs, actions = torch.randn(2, 64, OBS, generator=g), torch.rand(2, 64, ACT, generator=g) * 2 - 1
     critic = linear_critic(2, OBS, ACT, seed=1)
     assert switching(critic.heads(obs, actions))
     return obs, actions, critic
@@ -130,7 +133,7 @@ def test_ddpg_actor_gradient_comes_from_its_critic(ddpg):
     """DDPG: the actor descends -mean Q(x, mu(x)) of its one critic."""
     batch, critic = make_batch(ddpg, 64, OBS, ACT), linear_critic(1, OBS, ACT)
     loss, grad = actor_gradient(lambda a: ddpg.actor_loss(batch.obs, a, critic), batch.actions)
-    want_loss, want_grad = expected_actor(critic, batch.obs, batch.actions, torch.ones(64), use_min=False)
+    want_loss, want_grad = expected_actor(critic, batch.obs, batch.actions, torch.ones(2, 64), use_min=False)
     assert torch.allclose(loss, want_loss, atol=1e-6) and torch.allclose(grad, want_grad, atol=1e-7)
 
 
@@ -138,7 +141,7 @@ def test_td3_actor_gradient_comes_from_q1(td3, actor_case):
     """TD3: the actor's gradient is that of Q1 alone, also where Q2 is the smaller."""
     obs, actions, critic = actor_case
     loss, grad = actor_gradient(lambda a: td3.actor_loss(obs, a, critic), actions)
-    want_loss, want_grad = expected_actor(critic, obs, actions, torch.ones(len(obs)), use_min=False)
+    want_loss, want_grad = expected_actor(critic, obs, actions, torch.ones(obs.shape[:2]), use_min=False)
     assert torch.allclose(loss, want_loss, atol=1e-6) and torch.allclose(grad, want_grad, atol=1e-7)
 
 
@@ -148,10 +151,10 @@ def test_ddpgpp_actor_gradient_comes_from_min_q_or_q1_weighted_by_beta(ddpgpp, a
     """DDPG++: the actor's gradient is that of beta~ min(Q1, Q2) (Q1 with min_q=False); beta~ = 1
     without propensity."""
     obs, actions, critic = actor_case
-    beta = torch.rand(len(obs), generator=torch.Generator().manual_seed(2)) if weighted else None
+    beta = torch.rand(obs.shape[:2], generator=torch.Generator().manual_seed(2)) if weighted else None
     kwargs = {} if min_q else {"min_q": False}  # the default is min(Q1, Q2)
     loss, grad = actor_gradient(lambda a: ddpgpp.actor_loss(obs, a, critic, beta, **kwargs), actions)
-    weights = torch.ones(len(obs)) if beta is None else beta
+    weights = torch.ones(obs.shape[:2]) if beta is None else beta
     want_loss, want_grad = expected_actor(critic, obs, actions, weights, use_min=min_q)
     assert torch.allclose(loss, want_loss, atol=1e-6) and torch.allclose(grad, want_grad, atol=1e-7)
 
@@ -159,35 +162,45 @@ def test_ddpgpp_actor_gradient_comes_from_min_q_or_q1_weighted_by_beta(ddpgpp, a
 # ---------------------------------------------------------------------------------------------
 # The networks
 # ---------------------------------------------------------------------------------------------
-def test_critic_heads_are_independent_mlps_and_first_selects_q1(algo):
-    """Critic(...)(x, u) is (n, batch), head i the MLP of the i-th stacked weights; first=1 is Q1 only."""
-    torch.manual_seed(0)
-    n = 2
-    critic = algo.Critic(OBS, ACT, 8, n)
-    obs, action = torch.randn(5, OBS), torch.randn(5, ACT)
+def mlp_of(weights, biases, h):
+    """The tests' own MLP: h @ w + b per layer, ReLU between."""
+    for layer, (w, b) in enumerate(zip(weights, biases)):
+        h = h @ w + b
+        h = torch.relu(h) if layer < len(weights) - 1 else h
+    return h
+
+
+def test_critic_heads_are_independent_mlps_of_each_seed_and_first_selects_q1(algo):
+    """Critic(...)(x, u) is (seeds, n, batch): head i of seed k the MLP of the [k, i] stacked weights, on
+    seed k's inputs; first=1 is Q1 only; changing one seed's head changes nothing else."""
+    seeds, n = 3, 2
+    critic = algo.Critic(OBS, ACT, 8, n, generators(seeds))
+    obs, action = torch.randn(seeds, 5, OBS), torch.randn(seeds, 5, ACT)
     q = critic(obs, action)
-    assert q.shape == (n, 5)
-    for i in range(n):
-        h = torch.cat([obs, action], 1)
-        for layer, (w, b) in enumerate(zip(critic.weights, critic.biases)):
-            h = h @ w[i] + b[i]
-            h = torch.relu(h) if layer < len(critic.weights) - 1 else h
-        assert torch.allclose(q[i], h[:, 0], atol=1e-6)
-    assert critic(obs, action, first=1).shape == (1, 5)
-    assert torch.allclose(critic(obs, action, first=1), q[:1])
+    assert q.shape == (seeds, n, 5)
+    for k in range(seeds):
+        for i in range(n):
+            h = mlp_of([w[k, i] for w in critic.weights], [b[k, i] for b in critic.biases], torch.cat([obs[k], action[k]], 1))
+            assert torch.allclose(q[k, i], h[:, 0], atol=1e-6)
+    assert critic(obs, action, first=1).shape == (seeds, 1, 5)
+    assert torch.allclose(critic(obs, action, first=1), q[:, :1])
     with torch.no_grad():
-        critic.weights[0][1].add_(1.0)
-    assert torch.allclose(critic(obs, action)[0], q[0]) and not torch.allclose(critic(obs, action)[1], q[1])
+        critic.weights[0][1, 1].add_(1.0)
+    changed = ~torch.isclose(critic(obs, action), q).all(-1)
+    assert changed.tolist() == [[False, False], [False, True], [False, False]]
 
 
 def test_actor_maps_into_the_action_bounds(algo):
-    """Actor(x) = low + (net(x) + 1) scale, inside [low, high] even for extreme inputs."""
-    torch.manual_seed(0)
-    actor = algo.Actor(OBS, ACT, 8, np.array(LOW), np.array(HIGH))
-    obs = torch.randn(256, OBS) * 100
+    """Actor(x) = low + (tanh(MLP(x)) + 1) scale for each seed's weights, inside [low, high] even for
+    extreme inputs."""
+    actor = algo.Actor(OBS, ACT, 8, np.array(LOW), np.array(HIGH), generators(2))
+    obs = torch.randn(2, 256, OBS) * 100
     action = actor(obs)
+    assert action.shape == (2, 256, ACT)
     assert torch.allclose(actor.scale, (torch.tensor(HIGH) - torch.tensor(LOW)) / 2)
-    assert torch.allclose(action, actor.low + (actor.net(obs) + 1) * actor.scale)
+    for k in range(2):
+        net = torch.tanh(mlp_of([w[k] for w in actor.weights], [b[k] for b in actor.biases], obs[k]))
+        assert torch.allclose(action[k], actor.low + (net + 1) * actor.scale, atol=1e-6)
     assert (action >= actor.low).all() and (action <= actor.high).all()
 
 
@@ -215,9 +228,12 @@ def traced(request, tmp_path_factory):
             bound = inspect.signature(originals[key]).bind(*a, **k)
             bound.apply_defaults()
             record = dict(bound.arguments, out=out)
-            if key == "td_target":
-                with torch.random.fork_rng():
-                    record["again"] = originals[key](*a, **k)
+            if key == "td_target":  # the same batch again, the random streams put back as they were
+                rngs = record.get("rngs") or []
+                states = [g.get_state() for g in rngs]
+                record["again"] = originals[key](*a, **k)
+                for g, state in zip(rngs, states):
+                    g.set_state(state)
             calls[key].append(record)
             return out
         return wrapper
@@ -238,7 +254,7 @@ def test_main_target_uses_the_target_networks(traced):
     for key, target, online in (("actor_target", "actor_target", "actor"), ("critic_target", "critic_target", "critic")):
         nets = {id(c[key]): c[key] for c in calls["td_target"]}
         assert len(nets) == 1
-        state = next(iter(nets.values())).state_dict()
+        state = {name: p[0] for name, p in next(iter(nets.values())).named_parameters()}  # the one seed's slice
         assert all(torch.equal(state[n], ckpt[target][n]) for n in state)
         assert not all(torch.equal(state[n], ckpt[online][n]) for n in state)
     assert all(not c["out"].requires_grad for c in calls["td_target"])
@@ -273,8 +289,8 @@ def test_main_actor_objective_follows_the_flags(traced):
         if "--propensity" not in extra:
             assert beta is None
             continue
-        assert beta.shape == (len(call["obs"]),) and not beta.requires_grad
-        assert beta.min() == 0 and beta.max() == 1
+        assert beta.shape == call["obs"].shape[:2] and not beta.requires_grad
+        assert (beta.min(-1).values == 0).all() and (beta.max(-1).values == 1).all()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -312,8 +328,7 @@ def delayed(request, tmp_path_factory):
 def test_soft_update_is_an_exact_polyak_step_outside_autograd(algo):
     """soft_update(target, online, tau): every target parameter becomes (1 - tau) target + tau online,
     the online ones untouched, the target still a frozen leaf even when online requires grad."""
-    torch.manual_seed(0)
-    online, target = algo.Critic(OBS, ACT, 8, 2), algo.Critic(OBS, ACT, 8, 2)
+    online, target = algo.Critic(OBS, ACT, 8, 2, generators(2)), algo.Critic(OBS, ACT, 8, 2, generators(2, 5))
     target.requires_grad_(False)
     before = [p.clone() for p in target.parameters()]
     online_before = [p.clone() for p in online.parameters()]
@@ -354,47 +369,50 @@ def test_targets_move_exactly_tau_towards_the_online_networks(delayed):
 # ---------------------------------------------------------------------------------------------
 # The replay buffer, and what the loop puts into it
 # ---------------------------------------------------------------------------------------------
-def transition(i):
-    """Transition i, every field encoding i in exactly representable numbers."""
-    return (np.array([i, i + 0.5, -i], np.float32), np.array([i / 8, -i / 8], np.float32), 10.0 + i,
-            i % 3 == 0, np.array([i + 1, i + 0.25, -i], np.float32))
+def transition(i, k=0):
+    """Transition i of seed k, every field encoding i and k in exactly representable numbers."""
+    return (np.array([i, i + 0.5, -i - 100 * k], np.float32), np.array([i / 8, -k / 8], np.float32), 10.0 + i,
+            i % 3 == 0, np.array([i + 1, i + 0.25, -i - 100 * k], np.float32))
 
 
-def sampled_indices(buffer, n=2000):
-    """The transitions i of n samples, each checked field by field against transition(i)."""
-    batch = buffer.sample(n)
-    assert [tuple(v.shape) for v in batch] == [(n, 3), (n, 2), (n,), (n,), (n, 3)]
-    found = set()
-    for row in zip(*batch):
-        i = int(row[0][0])
-        want = transition(i)
-        assert np.array_equal(row[0].numpy(), want[0]) and np.array_equal(row[1].numpy(), want[1])
-        assert float(row[2]) == want[2] and float(row[3]) == float(want[3])
-        assert np.array_equal(row[4].numpy(), want[4])
-        found.add(i)
+def add(buffer, i, seeds):
+    """Transition i of every seed."""
+    buffer.add(*(np.stack(field) for field in zip(*(transition(i, k) for k in range(seeds)))))
+
+
+def sampled_indices(buffer, seeds, n=2000):
+    """The transitions i of n samples of each seed, each checked field by field against transition(i, k)."""
+    batch = buffer.sample(n, generators(seeds))
+    assert [tuple(v.shape) for v in batch] == [(seeds, n, 3), (seeds, n, 2), (seeds, n), (seeds, n), (seeds, n, 3)]
+    found = []
+    for k in range(seeds):
+        found.append(set())
+        for row in zip(*(v[k] for v in batch)):
+            i = int(row[0][0])
+            want = transition(i, k)
+            assert np.array_equal(row[0].numpy(), want[0]) and np.array_equal(row[1].numpy(), want[1])
+            assert float(row[2]) == want[2] and float(row[3]) == float(want[3])
+            assert np.array_equal(row[4].numpy(), want[4])
+            found[k].add(i)
     return found
 
 
 def test_buffer_stores_and_samples_what_was_added(algo):
-    """Below capacity: size and ptr count the additions; samples are whole added transitions, all of them."""
-    buffer = algo.ReplayBuffer(10, 3, 2, torch.device("cpu"))
+    """Below capacity: size counts the additions; each seed samples whole transitions of its own, all of them."""
+    buffer = algo.ReplayBuffer(2, 10, 3, 2, torch.device("cpu"))
     for i in range(6):
-        buffer.add(*transition(i))
-    assert buffer.size == 6 and buffer.ptr == 6
-    assert sampled_indices(buffer) == set(range(6))
+        add(buffer, i, 2)
+    assert buffer.size == 6 and buffer.added == 6
+    assert sampled_indices(buffer, 2) == [set(range(6))] * 2
 
 
 def test_buffer_wraps_around_at_capacity(algo):
-    """Past capacity the oldest transitions are overwritten: only the last `capacity` are sampled,
-    and state_dict round-trips them."""
-    buffer = algo.ReplayBuffer(4, 3, 2, torch.device("cpu"))
+    """Past capacity the oldest transitions are overwritten: only the last `capacity` are sampled."""
+    buffer = algo.ReplayBuffer(2, 4, 3, 2, torch.device("cpu"))
     for i in range(10):
-        buffer.add(*transition(i))
-    assert buffer.size == 4 and buffer.ptr == 10 % 4
-    assert sampled_indices(buffer) == {6, 7, 8, 9}
-    copy_ = algo.ReplayBuffer(4, 3, 2, torch.device("cpu"))
-    copy_.load_state_dict(buffer.state_dict())
-    assert (copy_.size, copy_.ptr) == (4, 2) and sampled_indices(copy_) == {6, 7, 8, 9}
+        add(buffer, i, 2)
+    assert buffer.size == 4 and buffer.added == 10
+    assert sampled_indices(buffer, 2) == [{6, 7, 8, 9}] * 2
 
 
 def test_loop_stores_real_final_observations_and_termination_only(algo, tmp_path, monkeypatch):
@@ -405,15 +423,22 @@ def test_loop_stores_real_final_observations_and_termination_only(algo, tmp_path
 
     class RecordingBuffer(algo.ReplayBuffer):
         def add(self, obs, action, reward, terminated, next_obs):
-            added.append((np.array(obs, copy=True), float(reward), bool(terminated), np.array(next_obs, copy=True)))
+            added.append([(np.array(o, copy=True), float(r), bool(d), np.array(n, copy=True))
+                          for o, r, d, n in zip(obs, reward, terminated, next_obs)])
             super().add(obs, action, reward, terminated, next_obs)
 
     monkeypatch.setattr(algo, "ReplayBuffer", RecordingBuffer)
     steps = 40
     run_main(algo, tmp_path, "--env", register_tiny_env(), "--total-timesteps", str(steps), "--learning-starts", "20",
              "--batch-size", "8", "--hidden-size", "8", "--eval-every", str(steps), "--eval-episodes", "1",
-             "--threads", "1", "--no-save-model")
-    assert len(added) == steps
+             "--threads", "1", "--no-save-model", "--num-seeds", "2", name="run__s{seed}")
+    assert len(added) == steps and all(len(seeds) == 2 for seeds in added)
+    for k in range(2):
+        check_transitions([seeds[k] for seeds in added])
+
+
+def check_transitions(added):
+    """One seed's stored transitions: each one a real step of the tiny env, episodes complete."""
     episodes = {}
     for obs, reward, terminated, next_obs in added:
         episode, t = next_obs

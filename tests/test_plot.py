@@ -1,5 +1,6 @@
-"""plot.py on a tiny synthetic runs/ folder: the numbers in the tables, the notes on missing and
-unfinished runs, and the PNG."""
+"""plot.py on a tiny synthetic runs/ folder: the numbers in the tables (mean ± std, then each
+seed's value), the notes on missing and unfinished runs, the tables per budget of an experiment
+with several budgets, and the PNG."""
 import importlib.util
 import json
 import subprocess
@@ -64,11 +65,16 @@ def test_tables_and_notes(runs, tmp_path):
     assert header == "| env | steps | ddpg | paper (ddpg) | ddpgpp propensity |"
     final, train = [line for line in lines if line.startswith("| Hopper-v4 |")]
     # final evals: ddpg 300, 500 -> 400 +- 100; ddpgpp propensity: 700 alone; the unfinished seed 3 left out
-    assert final == "| Hopper-v4 | 1000 | 400.0 ± 100.0 (n=2) | 1501 | 700.0 ± 0.0 (n=1) |"
+    assert final == "| Hopper-v4 | 1000 | 400.0 ± 100.0 (n=2): 300, 500 | 1501 | 700.0 ± 0.0 (n=1): 700 |"
     # last 10 % of steps (rows at 950 and 1000), weighted by episodes: (100 + 3 * 200) / 4 = 175 and
     # (300 + 500) / 2 = 400 -> 287.5 +- 112.5; ddpgpp propensity: the 1000 row has no episodes -> 50
-    assert train == "| Hopper-v4 | 1000 | 287.5 ± 112.5 (n=2) | 50.0 ± 0.0 (n=1) |"
+    # (below 100: one decimal)
+    assert train == "| Hopper-v4 | 1000 | 287.5 ± 112.5 (n=2): 175, 400 | 50.0 ± 0.0 (n=1): 50.0 |"
     assert "Final success rate" not in md
+    # a single budget: one table set, titles without a budget, no daggers
+    assert [line for line in lines if line.startswith("## ")] == [
+        "## Final evaluation return", "## Training return, last 10 % of steps", "## Unfinished and missing runs"]
+    assert "†" not in md and "population std (numpy's default, ddof=0)" in md and "in seed order" in md
     for note in ("unfinished: quick__Hopper-v4__ddpg__s3 at step 500 of 1000", "missing: Hopper-v4 ddpgpp propensity seeds 2, 3"):
         assert note in md and note in stdout
     assert "9999" not in md
@@ -82,8 +88,100 @@ def test_run_without_a_kit_name_and_success_rate(tmp_path):
     write_run(runs, "door-b", "td3", 2, rows(20, [(1, 1), (1, 1)], {"eval_success": 0.4}), exp="adroit", env="AdroitHandDoor-v1")
     plot("--runs", runs, "--out", tmp_path / "results", block_matplotlib=True)
     md = (tmp_path / "results" / "adroit.md").read_text()
-    assert "| AdroitHandDoor-v1 | 1000 | 15.0 ± 5.0 (n=2) |" in md          # label: the algorithm
-    assert "| AdroitHandDoor-v1 | 1000 | 30.0 ± 10.0 (n=2) | 0 |" in md     # success %, paper TD3 0
+    assert "| AdroitHandDoor-v1 | 1000 | 15.0 ± 5.0 (n=2): 10.0, 20.0 |" in md          # label: the algorithm
+    assert "| AdroitHandDoor-v1 | 1000 | 30.0 ± 10.0 (n=2): 20.0, 40.0 | 0 |" in md     # success %, paper TD3 0
+
+
+def test_one_budget_per_env_is_one_table_set(tmp_path):
+    """Each env with its own budget (as table1: Hopper 3M, the rest 10M): one table set as before."""
+    runs = tmp_path / "runs"
+    write_run(runs, "t__Hopper-v4__td3__s1", "td3", 1, rows(300, [(100, 1), (200, 1)]), exp="t")
+    write_run(runs, "t__Walker2d-v4__td3__s1", "td3", 1, long_rows((0, [(0, 1), (0, 1)]), (900, [(400, 1), (600, 1)])),
+              exp="t", env="Walker2d-v4", total=2000)
+    plot("--runs", runs, "--out", tmp_path / "results", block_matplotlib=True)
+    md = (tmp_path / "results" / "t.md").read_text()
+    assert "| Walker2d-v4 | 2000 | 900.0 ± 0.0 (n=1): 900 | 4753 |" in md
+    assert "| Hopper-v4 | 1000 | 300.0 ± 0.0 (n=1): 300 | 2752 |" in md
+    assert [line for line in md.splitlines() if line.startswith("## ")] == [
+        "## Final evaluation return", "## Training return, last 10 % of steps", "## Unfinished and missing runs"]
+    assert "†" not in md
+
+
+def long_rows(at_1000, at_2000, last=2000):
+    """Rows of a 2000-step run (up to `last`): those of rows(*at_1000) up to step 1000, then an eval
+    and a training return at 1500 and a training return at 1800 (outside the last 10 % of both
+    budgets), and at_2000 = (final eval, [(return, episodes) at 1900, at 2000])."""
+    final_eval, late = at_2000
+    table = rows(*at_1000) + [
+        {"step": 1500, "eval_return": 77777, "train_return": 77777, "train_episodes": 9},
+        {"step": 1800, "train_return": 88888, "train_episodes": 9},
+        {"step": 1900, "train_return": late[0][0], "train_episodes": late[0][1]},
+        {"step": 2000, "train_return": late[1][0], "train_episodes": late[1][1], "eval_return": final_eval}]
+    return [row for row in table if row["step"] <= last]
+
+
+@pytest.fixture
+def two_budgets(tmp_path):
+    """An experiment as mid: td3 and ddpgpp at 2000 steps on HalfCheetah and (td3) Walker2d; at 1000
+    steps on HalfCheetah, ddpgpp learning-rate-1e-3 (its td3 and ddpgpp: the first 1000 steps of
+    the 2000-step runs). Seeds 1, 2, 10 (s10 sorts before s2 by folder name)."""
+    runs = tmp_path / "runs"
+    td3 = {1: ((300, [(100, 1), (200, 3)]), (3000, [(1000, 1), (2000, 1)])),
+           2: ((500, [(300, 1), (500, 1)]), (5000, [(3000, 1), (3000, 1)])),
+           10: ((700, [(600, 1), (600, 1)]), (4000, [(2000, 1), (2000, 3)]))}
+    for seed, (at_1000, at_2000) in td3.items():
+        for env in ("HalfCheetah-v4", "Walker2d-v4"):
+            write_run(runs, f"mid__{env}__td3__s{seed}", "td3", seed, long_rows(at_1000, at_2000),
+                      exp="mid", env=env, total=2000)
+    write_run(runs, "mid__HalfCheetah-v4__ddpgpp__s1", "ddpgpp", 1,
+              long_rows((200, [(150, 1), (150, 1)]), (2500, [(2500, 1), (2500, 1)])), exp="mid", env="HalfCheetah-v4", total=2000)
+    # seed 2 is still going, past step 1000: it counts at 1000 steps; seed 10 is missing
+    write_run(runs, "mid__HalfCheetah-v4__ddpgpp__s2", "ddpgpp", 2,
+              long_rows((400, [(250, 1), (250, 1)]), (0, [(0, 1), (0, 1)]), last=1500), exp="mid", env="HalfCheetah-v4", total=2000)
+    lr = {1: (600, [(50, 1), (70, 1)]), 2: (800, [(20, 1), (30, 1)]), 10: (1000, [(45.5, 1), (45.5, 1)])}
+    for seed, at_1000 in lr.items():
+        write_run(runs, f"mid__HalfCheetah-v4__ddpgpp__learning-rate-1e-3__s{seed}", "ddpgpp", seed, rows(*at_1000),
+                  exp="mid", env="HalfCheetah-v4", total=1000)
+    return runs
+
+
+def test_tables_per_budget(two_budgets, tmp_path):
+    out = tmp_path / "results"
+    stdout = plot("--runs", two_budgets, "--out", out, "mid", block_matplotlib=True).stdout
+    md = (out / "mid.md").read_text()
+    lines = md.splitlines()
+    # one table set per budget, largest first
+    assert [line for line in lines if line.startswith("## ")] == [
+        "## Final evaluation return, 2000 steps", "## Training return, last 10 % of steps, 2000 steps",
+        "## Final evaluation return, 1000 steps", "## Training return, last 10 % of steps, 1000 steps",
+        "## Unfinished and missing runs"]
+    headers = [line for line in lines if line.startswith("| env |")]
+    assert headers[0] == "| env | steps | td3 | paper (td3) | ddpgpp | paper (ddpgpp) |"
+    assert headers[2] == "| env | steps | td3 | paper (td3) | ddpgpp | paper (ddpgpp) | ddpgpp learning-rate-1e-3 |"
+    cheetah = [line for line in lines if line.startswith("| HalfCheetah-v4 |")]
+    walker = [line for line in lines if line.startswith("| Walker2d-v4 |")]
+    assert len(cheetah) == 4 and len(walker) == 2    # Walker2d has no 1000-step runs: not in those tables
+    # 2000 steps: the last rows, seeds in seed order (1, 2, 10); ddpgpp: the finished seed 1 alone
+    assert cheetah[0] == "| HalfCheetah-v4 | 2000 | 4000.0 ± 816.5 (n=3): 3000, 5000, 4000 | 12507 | 2500.0 ± 0.0 (n=1): 2500 | 15342 |"
+    assert walker[0] == "| Walker2d-v4 | 2000 | 4000.0 ± 816.5 (n=3): 3000, 5000, 4000 | 4753 | – | 5701 |"
+    # training over 1800 < step <= 2000: (1000 + 2000) / 2, 3000, (2000 + 3 * 2000) / 4; ddpgpp 2500
+    assert cheetah[1] == "| HalfCheetah-v4 | 2000 | 2166.7 ± 623.6 (n=3): 1500, 3000, 2000 | 2500.0 ± 0.0 (n=1): 2500 |"
+    # 1000 steps: td3 and ddpgpp (with the still-going seed 2) at their row 1000 (the last rows would give
+    # 3000, 5000, 4000), daggered; the 1000-step runs as they are (training returns below 100: one decimal)
+    assert cheetah[2] == ("| HalfCheetah-v4 | 1000 | 500.0 ± 163.3 (n=3): 300, 500, 700 † | 12507 | "
+                          "300.0 ± 100.0 (n=2): 200, 400 † | 15342 | 800.0 ± 163.3 (n=3): 600, 800, 1000 |")
+    # training over 900 < step <= 1000 (the rows at 1500 to 2000 left out): 175, 400, 600; 150, 250; 60, 25, 45.5
+    assert cheetah[3] == ("| HalfCheetah-v4 | 1000 | 391.7 ± 173.6 (n=3): 175, 400, 600 † | "
+                          "200.0 ± 50.0 (n=2): 150, 250 † | 43.5 ± 14.4 (n=3): 60.0, 25.0, 45.5 |")
+    footnote = "† the first 1000 steps of the longer runs (same flags and code, so the same computation as a run of 1000 steps)"
+    assert md.count(footnote) == 2 and "† the first 2000" not in md
+    assert md.index(footnote) > md.index("## Final evaluation return, 1000 steps")
+    # notes: the unfinished run, and the missing seed per budget
+    for note in ("unfinished: mid__HalfCheetah-v4__ddpgpp__s2 at step 1500 of 2000",
+                 "missing: HalfCheetah-v4 ddpgpp seeds 10 (2000 steps)", "missing: HalfCheetah-v4 ddpgpp seeds 10 (1000 steps)"):
+        assert f"- {note}" in md and note in stdout
+    assert sum(line.startswith("- ") for line in lines) == 3
+    assert "77777" not in md and "88888" not in md
 
 
 @pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None, reason="matplotlib is not installed")
@@ -92,3 +190,9 @@ def test_png(runs, tmp_path):
     plot("--runs", runs, "--out", out)
     for exp in ("quick", "td3"):
         assert (out / f"{exp}.png").stat().st_size > 10_000 and (out / f"{exp}.md").exists()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None, reason="matplotlib is not installed")
+def test_png_two_budgets(two_budgets, tmp_path):
+    plot("--runs", two_budgets, "--out", tmp_path / "results", "mid")
+    assert (tmp_path / "results" / "mid.png").stat().st_size > 10_000
