@@ -603,7 +603,8 @@ class Interval:
 
 
 class StopOnSignal:
-    """SIGINT / SIGTERM ask the loop to finish its step, log and checkpoint; a second one exits at once."""
+    """SIGINT / SIGTERM ask the loop to finish its step, log and checkpoint; a second Ctrl-C exits at once (a
+    repeated SIGTERM does not: a scheduler may send it to the process and its group both)."""
 
     def __enter__(self):
         self.signal = None
@@ -612,7 +613,9 @@ class StopOnSignal:
 
     def handle(self, signum, frame):
         if self.signal is not None:
-            raise KeyboardInterrupt
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            return
         self.signal = signal.Signals(signum).name
         print(f"\n{self.signal}: finishing this step, then saving and exiting (again to quit at once)", flush=True)
 
@@ -740,15 +743,14 @@ class Runs:
             envs[k].unwrapped.np_random.bit_generator.state = ckpt["rng"]["env"]
             envs[k].action_space.np_random.bit_generator.state = ckpt["rng"]["action_space"]
         saved = [ckpt["buffer"] for ckpt in checkpoints]
-        refill = any(b is None for b in saved) or len({b["added"] for b in saved}) > 1
+        refill = any(b is None for b in saved) or len({(b["added"], b["capacity"]) for b in saved}) > 1
         if refill:
             self.chunks = [[] for _ in checkpoints]
             print(f"resuming without a saved replay buffer: refilling it with {self.args.learning_starts} steps of "
                   "the resumed policy (with its exploration noise) before the next update")
+        elif not load_buffer(self.dirs, buffer, saved):
+            self.chunks, self.saved_rows = [[] for _ in checkpoints], 0
         else:
-            buffer.added = saved[0]["added"]
-            for k, folder in enumerate(self.dirs):
-                load_chunks(folder, buffer, k, saved[k]["chunks"])
             self.saved_rows = buffer.added
         if not all(ckpt["episode_boundary"] for ckpt in checkpoints):
             print("the checkpoint fell mid-episode: the resumed run starts a new episode")
@@ -829,15 +831,19 @@ def save_chunk(folder, buffer, k, chunks, saved_rows):
     return chunks
 
 
-def load_chunks(folder, buffer, k, chunks):
-    """Seed k's transitions from the chunks its checkpoint names: each one back in row t % capacity, the
-    newest `capacity` of them (fewer rows under a smaller --buffer-size)."""
-    oldest = buffer.added - buffer.capacity
-    for first, last, name in chunks:
-        rows = np.load(folder / "buffer" / name)
-        t = torch.arange(first, last)
-        keep = t >= oldest
-        buffer.data[k, t[keep] % buffer.capacity] = torch.from_numpy(rows)[keep].to(buffer.data.device)
+def load_buffer(folders, buffer, saved):
+    """Each seed's transitions from the chunks its checkpoint names, those that were in its ring then: under
+    the same capacity each back in row t % capacity, as they were; under another, the newest that fit, oldest
+    first from row 0. Returns whether they kept their numbering (else the next checkpoint writes them anew)."""
+    same = saved[0]["capacity"] == buffer.capacity
+    for k, (folder, s) in enumerate(zip(folders, saved)):
+        oldest = s["added"] - min(s["added"], s["capacity"])
+        parts = [np.load(folder / "buffer" / name)[max(oldest - first, 0):] for first, last, name in sorted(s["chunks"]) if last > oldest]
+        rows = torch.from_numpy(np.concatenate(parts)).to(buffer.data.device)
+        index = torch.arange(oldest, s["added"]) % buffer.capacity if same else torch.arange(min(len(rows), buffer.capacity))
+        buffer.data[k, index] = rows[len(rows) - len(index):]
+    buffer.added = saved[0]["added"] if same else min(saved[0]["added"], saved[0]["capacity"], buffer.capacity)
+    return same
 
 
 def save_atomic(obj, path):

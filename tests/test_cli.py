@@ -2,7 +2,9 @@
 bad input, a copy of the file running alone, and CPU determinism."""
 import dataclasses
 import hashlib
+import importlib.util
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -83,54 +85,177 @@ def test_eval_only_reproduces_the_final_eval_return(algo, short_run):
 
 
 # ---------------------------------------------------------------------------------------------
-# Bad input: every case a one-line error naming the problem, in-process through main(argv)
+# Bad input: every flag outside its domain, every combination that cannot work, every path the run
+# would write or read: a one-line error (exit status 1), before any folder is made
 # ---------------------------------------------------------------------------------------------
-BAD = {  # case: (flags overriding a tiny valid run, words the message must contain)
-    "unknown-env": (["--env", "NoSuchEnv-v0"], ["unknown env", "NoSuchEnv-v0"]),
-    "discrete-actions": (["--env", "CartPole-v1"], ["CartPole-v1", "Discrete", "Box"]),
-    "total-timesteps-0": (["--total-timesteps", "0"], ["--total-timesteps"]),
-    "total-timesteps-negative": (["--total-timesteps", "-5"], ["--total-timesteps"]),
-    "batch-size-0": (["--batch-size", "0"], ["--batch-size"]),
-    "batch-size-negative": (["--batch-size", "-1"], ["--batch-size"]),
-    "buffer-size-0": (["--buffer-size", "0"], ["--buffer-size"]),
-    "buffer-size-negative": (["--buffer-size", "-10"], ["--buffer-size"]),
-    "tau-0": (["--tau", "0"], ["--tau"]),
-    "tau-negative": (["--tau", "-0.1"], ["--tau"]),
-    "tau-above-1": (["--tau", "1.5"], ["--tau"]),
-    "gamma-1": (["--gamma", "1"], ["--gamma"]),
-    "gamma-above-1": (["--gamma", "1.5"], ["--gamma"]),
-    "gamma-negative": (["--gamma", "-0.1"], ["--gamma"]),
-    "missing-checkpoint": (["--eval-only", "--checkpoint", "/nonexistent/model.pt"], ["/nonexistent/model.pt"]),
-    "missing-resume": (["--resume", "/nonexistent/model.pt"], ["/nonexistent/model.pt"]),
-    "learning-starts-equal": (["--learning-starts", "2"], ["--learning-starts", "--total-timesteps"]),
-    "learning-starts-above": (["--learning-starts", "50"], ["--learning-starts", "--total-timesteps"]),
+# The domain of each numeric flag, as specified (the files declare the same in Args)
+DOMAINS = {
+    "seed": "[0, inf)", "num_seeds": "[1, inf)", "total_timesteps": "[1, inf)",
+    "learning_starts": "[0, --total-timesteps)", "batch_size": "[1, --buffer-size]", "buffer_size": "[1, inf)",
+    "learning_rate": "(0, inf)", "gamma": "[0, 1)", "tau": "(0, 1]", "hidden_size": "[1, inf)",
+    "exploration_noise": "[0, inf)", "policy_frequency": "[1, inf)", "policy_noise": "[0, inf)", "noise_clip": "[0, inf)",
+    "propensity_l2": "(0, inf)", "propensity_steps": "[1, inf)", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)",
+    "log_every": "[1, inf)", "threads": "[0, 1024]", "checkpoint_every": "[0, inf)", "stop_after_step": "[0, --total-timesteps]",
 }
+# Flags any value of which is valid (free text), and the booleans (only a malformed flag is bad)
+ANY_VALUE = {"exp_name", "wandb_project"}
 
 
 def tiny(tmp_path):
     """A valid run of 2 steps: a check that lets bad input through fails the test cheaply."""
     return ["--env", "Pendulum-v1", "--total-timesteps", "2", "--learning-starts", "1", "--batch-size", "1",
             "--hidden-size", "8", "--eval-episodes", "1", "--threads", "1", "--no-save-model",
-            "--output-dir", str(tmp_path)]
+            "--output-dir", str(tmp_path / "out")]
 
 
-@pytest.mark.parametrize("case", list(BAD))
-def test_bad_input_gives_a_one_line_error(algo, case, tmp_path):
-    """Each bad flag value ends main with one '<file>.py: error:' line naming it (exit status 1)."""
-    flags, words = BAD[case]
-    assert_one_line_error(algo, error_of(algo, tiny(tmp_path) + flags), *words)
+def outside(domain, kind, base):
+    """Values just outside an interval like "[0, 1)" (ends: numbers, inf, or flags of the base run): below
+    the low end or at it if excluded, above the high end or at it if excluded, and for floats nan and inf."""
+    low, high = (float(base[end[2:].replace("-", "_")] if end.startswith("--") else end) for end in domain[1:-1].split(", "))
+    values = [low if domain[0] == "(" else low - (1 if kind is int else 0.5)]
+    if math.isfinite(high):
+        values.append(high if domain[-1] == ")" else high + (1 if kind is int else 0.5))
+    if kind is float:
+        values += [math.nan, math.inf]
+    return [str(int(v)) if kind is int else str(v) for v in values]
+
+
+TINY_BASE = {"total_timesteps": 2, "buffer_size": 1_000_000}
+
+
+def domain_cases():
+    for flag_name, domain in DOMAINS.items():
+        kind = float if any(c in domain for c in "(") or flag_name in ("gamma", "tau", "exploration_noise", "policy_noise",
+                                                                           "noise_clip", "learning_rate", "propensity_l2") else int
+        for value in outside(domain, kind, TINY_BASE):
+            yield f"{flag_name}={value}", flag_name, ["--" + flag_name.replace("_", "-"), value], ["--" + flag_name.replace("_", "-"), "must be in"]
+
+
+def write_corrupt(tmp_path):
+    path = tmp_path / "corrupt.pt"
+    path.write_bytes(b"not a checkpoint")
+    return str(path)
+
+
+def write_file(tmp_path):
+    path = tmp_path / "a-file"
+    path.write_text("x")
+    return str(path)
+
+
+OTHER_CASES = [  # case, the flag it is about, flags (callables get tmp_path), words the message must contain
+    ("env-unknown", "env", ["--env", "NoSuchEnv-v0"], ["unknown env", "NoSuchEnv-v0"]),
+    ("env-discrete", "env", ["--env", "CartPole-v1"], ["CartPole-v1", "Discrete", "Box"]),
+    ("env-empty", "env", ["--env", ""], ["unknown env"]),
+    ("env-namespace", "env", ["--env", "nosuchpackage/Thing-v0"], ["unknown env", "nosuchpackage/Thing-v0"]),
+    ("seed-derived-overflow", "seed", ["--seed", str(2**32 - 100)], ["--seed", "2^32"]),
+    ("device-unknown", "device", ["--device", "gpu"], ["--device", "'gpu'"]),
+    ("device-index", "device", ["--device", "cuda:x"], ["--device", "'cuda:x'"]),
+    ("run-name-path", "run_name", ["--run-name", "a/b"], ["--run-name", "without /"]),
+    ("run-name-dots", "run_name", ["--run-name", ".."], ["--run-name"]),
+    ("output-dir-file", "output_dir", ["--output-dir", write_file], ["a-file", "is a file"]),
+    ("output-dir-below-file", "output_dir", ["--output-dir", lambda t: write_file(t) + "/runs"], ["a-file", "is a file"]),
+    ("resume-missing", "resume", ["--resume", "/nonexistent/model.pt"], ["/nonexistent/model.pt", "does not exist"]),
+    ("resume-folder", "resume", ["--resume", lambda t: str(t)], ["is not a file"]),
+    ("resume-corrupt", "resume", ["--resume", write_corrupt], ["cannot read checkpoint", "corrupt.pt"]),
+    ("resume-with-eval-only", "resume", ["--resume", write_corrupt, "--eval-only", "--checkpoint", write_corrupt],
+     ["--eval-only", "--resume"]),
+    ("resume-seeds-without-template", "resume", ["--resume", write_corrupt, "--num-seeds", "2"], ["{seed}"]),
+    ("checkpoint-without-eval-only", "checkpoint", ["--checkpoint", write_corrupt], ["--checkpoint", "--eval-only"]),
+    ("checkpoint-missing", "checkpoint", ["--eval-only", "--checkpoint", "/nonexistent/model.pt"], ["/nonexistent/model.pt"]),
+    ("checkpoint-corrupt", "checkpoint", ["--eval-only", "--checkpoint", write_corrupt], ["cannot read checkpoint"]),
+    ("eval-only-without-checkpoint", "eval_only", ["--eval-only"], ["--eval-only", "--checkpoint"]),
+    ("eval-only-several-seeds", "eval_only", ["--eval-only", "--checkpoint", write_corrupt, "--num-seeds", "2"], ["--num-seeds 1"]),
+    ("cudagraphs-without-compile", "cudagraphs", ["--cudagraphs"], ["--cudagraphs", "--compile"]),
+    ("tensorboard-missing", "tensorboard", ["--tensorboard"], ["tensorboard", "pip install"]),
+    ("track-missing", "track", ["--track"], ["wandb", "pip install"]),
+    ("capture-video-missing", "capture_video", ["--capture-video"], ["moviepy", "pip install"]),
+]
+PACKAGES = {"tensorboard": "tensorboard", "track": "wandb", "capture_video": "moviepy"}
+CASES = {case: (flag_name, flags, words) for case, flag_name, flags, words in [*domain_cases(), *OTHER_CASES]}
+
+
+def test_every_numeric_flag_declares_the_specified_domain(algo):
+    """The domains in Args are the specified ones (the cases below are built from the specification)."""
+    declared = {f.name: f.metadata["domain"] for f in dataclasses.fields(algo.Args) if f.metadata["domain"]}
+    assert declared == {name: d for name, d in DOMAINS.items() if name in {f.name for f in dataclasses.fields(algo.Args)}}
+
+
+def test_every_flag_has_a_bad_input_case_or_takes_any_value(algo):
+    """Each flag of each file is covered below: an out-of-domain value or a combination case, the malformed
+    case (every flag), or it is free text."""
+    covered = {flag_name for flag_name, _, _ in CASES.values()} | ANY_VALUE
+    booleans = {f.name for f in dataclasses.fields(algo.Args) if f.type is bool}
+    assert {f.name for f in dataclasses.fields(algo.Args)} - covered - booleans == set()
+
+
+def resolve(flags, tmp_path):
+    return [f(tmp_path) if callable(f) else f for f in flags]
+
+
+def assert_refused_before_anything(module, argv, tmp_path, *words):
+    """main(argv) ends with one '<file>.py: error:' line naming each word, and no run folder was made."""
+    assert_one_line_error(module, error_of(module, argv), *words)
+    assert not (tmp_path / "out").exists(), "a run folder was made before the refusal"
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_bad_input_gives_a_one_line_error_before_anything_is_made(algo, case, tmp_path):
+    flag_name, flags, words = CASES[case]
+    if flag_name not in {f.name for f in dataclasses.fields(algo.Args)}:
+        pytest.skip(f"{algo.ALGO}.py has no --{flag_name.replace('_', '-')}")
+    if flag_name in PACKAGES and importlib.util.find_spec(PACKAGES[flag_name]) is not None:
+        pytest.skip(f"{PACKAGES[flag_name]} is installed here")
+    assert_refused_before_anything(algo, tiny(tmp_path) + resolve(flags, tmp_path), tmp_path, *words)
+
+
+NUMERIC = [f.name for f in dataclasses.fields(__import__("conftest").load("ddpgpp").Args) if f.type in (int, float)]
+
+
+@pytest.mark.parametrize("flag_name", NUMERIC + ["propensity", "save_model"])
+def test_a_malformed_flag_gives_one_line_with_a_short_usage(algo, flag_name, tmp_path):
+    """A number flag given text, or a boolean flag given a value: one line with a short usage, not argparse's
+    whole usage block."""
+    if flag_name not in {f.name for f in dataclasses.fields(algo.Args)}:
+        pytest.skip(f"{algo.ALGO}.py has no --{flag_name.replace('_', '-')}")
+    flag = "--" + flag_name.replace("_", "-")
+    bad = [flag, "abc"] if flag_name in NUMERIC else [f"{flag}=yes"]
+    assert_refused_before_anything(algo, tiny(tmp_path) + bad, tmp_path, flag, f"usage: {algo.ALGO}.py [flags]; see --help")
+
+
+def test_unknown_flags_and_free_text_flags(algo, tmp_path):
+    assert_refused_before_anything(algo, tiny(tmp_path) + ["--no-such-flag", "1"], tmp_path, "--no-such-flag", "usage:")
+    assert algo.main(tiny(tmp_path) + ["--exp-name", "any text, even {braces}", "--wandb-project", "x y"])["step"] == 2
+
+
+@pytest.mark.parametrize("flags, words", [(["--learning-rate", "abc"], ["--learning-rate", "usage:"]),
+                                          (["--tau", "-1"], ["--tau", "(0, 1]"]),
+                                          (["--output-dir", "FILE"], ["is a file"]),
+                                          (["--eval-only", "--checkpoint", "/nonexistent/model.pt"], ["does not exist"])],
+                         ids=["malformed", "domain", "path", "checkpoint"])
+def test_a_refusal_is_one_line_on_stderr_and_exit_status_1(algo, flags, words, tmp_path):
+    """In a real process: exit status 1, exactly one line on stderr, no traceback, nothing made."""
+    flags = [write_file(tmp_path) if f == "FILE" else f for f in flags]
+    proc = subprocess.run([sys.executable, algo.__file__, *tiny(tmp_path), *flags], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"{algo.ALGO}.py: error: "), proc.stderr
+    assert all(word in lines[0] for word in words), lines[0]
+    assert not (tmp_path / "out").exists()
 
 
 def test_tiny_valid_run_is_accepted(algo, tmp_path):
     """The base of the bad-input cases is itself valid (so each case fails for its own flag), with the
-    interval ends --tau 1 and --gamma 0 allowed."""
-    assert algo.main(tiny(tmp_path) + ["--tau", "1", "--gamma", "0"])["step"] == 2
+    interval ends --tau 1, --gamma 0, --learning-starts 0, --stop-after-step = total and --threads 0 allowed."""
+    result = algo.main(tiny(tmp_path) + ["--tau", "1", "--gamma", "0", "--learning-starts", "0", "--stop-after-step", "2",
+                                         "--threads", "0"])
+    assert result["step"] == 2
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")
 def test_cuda_without_cuda_is_refused(algo, tmp_path):
     """--device cuda on a machine without CUDA is a one-line error, not a traceback."""
-    assert_one_line_error(algo, error_of(algo, tiny(tmp_path) + ["--device", "cuda"]), "--device cuda", "CUDA")
+    assert_refused_before_anything(algo, tiny(tmp_path) + ["--device", "cuda"], tmp_path, "--device cuda", "CUDA")
 
 
 def foreign(algo, ddpg, td3):
@@ -161,10 +286,11 @@ def test_refused_resume_leaves_the_run_untouched(algo, ddpg, td3, short_run, tmp
     other = foreign(algo, ddpg, td3)
     run_dir = tmp_path / "other"
     shutil.copytree(short_run(other)[1], run_dir)
-    before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+    files = lambda: {str(p.relative_to(run_dir)): p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+    before = files()
     message = error_of(algo, [*SHORT, "--resume", str(run_dir / "model.pt")])
     assert_one_line_error(algo, message, "algo", repr(other.ALGO), repr(algo.ALGO))
-    assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
+    assert files() == before
 
 
 # ---------------------------------------------------------------------------------------------

@@ -53,14 +53,24 @@ def same_state(a, b):
     return a == b
 
 
+def chunk_rows(folder):
+    """The buffer chunk files of a run folder: {name: rows}."""
+    return {p.name: len(np.load(p)) for p in sorted((folder / "buffer").glob("*.npy"))}
+
+
 def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path):
-    """Stopped at an episode boundary with the buffer saved, then resumed: the same metrics.csv."""
+    """Stopped at an episode boundary and resumed with no extra flag: the same metrics.csv and final
+    networks as an uninterrupted run. The buffer went to disk in three increments (rolling checkpoints at
+    400 and 800, the stop at 1000), each one only the rows added since the previous."""
     run(algo, tmp_path, "whole", "--total-timesteps", 1400)
-    run(algo, tmp_path, "split", "--total-timesteps", 1400, "--stop-after-step", 1000, "--save-buffer")
+    run(algo, tmp_path, "split", "--total-timesteps", 1400, "--stop-after-step", 1000, "--checkpoint-every", 400)
     first = torch.load(tmp_path / "split" / "model.pt", weights_only=False)
-    assert first["step"] == 1000 and first["episode_boundary"] and len(first["buffer"]["data"]) == 1000
+    assert first["step"] == 1000 and first["episode_boundary"] and first["buffer"]["added"] == 1000
+    assert chunk_rows(tmp_path / "split") == {"000000000000-000000000400.npy": 400, "000000000400-000000000800.npy": 400,
+                                              "000000000800-000000001000.npy": 200}
+    assert [name for *_, name in first["buffer"]["chunks"]] == list(chunk_rows(tmp_path / "split"))
     assert len(rows(tmp_path / "split" / "metrics.csv")) == 5  # rows at 200, 400, ..., 1000
-    train(algo, "--total-timesteps", 1400, "--resume", str(tmp_path / "split" / "model.pt"), "--save-buffer")
+    train(algo, "--total-timesteps", 1400, "--resume", str(tmp_path / "split" / "model.pt"), "--checkpoint-every", 400)
     assert rows(tmp_path / "split" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
     whole = torch.load(tmp_path / "whole" / "model.pt", weights_only=False)
     split = torch.load(tmp_path / "split" / "model.pt", weights_only=False)
@@ -70,14 +80,22 @@ def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path):
 
 def test_resume_restores_exactly_what_was_saved(ddpgpp, tmp_path):
     """Resuming and saving at once writes back the same networks, optimizers, step, RNGs and buffer."""
-    run(ddpgpp, tmp_path, "r", "--total-timesteps", 1400, "--stop-after-step", 700, "--save-buffer", "--propensity")
+    run(ddpgpp, tmp_path, "r", "--total-timesteps", 1400, "--stop-after-step", 700, "--propensity")
     path = tmp_path / "r" / "model.pt"
-    saved = torch.load(path, weights_only=False)
-    train(ddpgpp, "--total-timesteps", 700, "--resume", str(path), "--save-buffer", "--propensity")
+    saved, chunks = torch.load(path, weights_only=False), chunk_rows(tmp_path / "r")
+    loaded = []
+    with pytest.MonkeyPatch.context() as mp:  # keep the buffer the resumed run loaded
+        real = ddpgpp.load_buffer
+        mp.setattr(ddpgpp, "load_buffer", lambda folders, buffer, saved: (loaded.append(buffer), real(folders, buffer, saved))[1])
+        train(ddpgpp, "--total-timesteps", 700, "--resume", str(path), "--propensity")
     again = torch.load(path, weights_only=False)
     assert saved["step"] == again["step"] == 700 and saved["updates"] == again["updates"] == 400
     for key in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt", "rng", "buffer"):
         assert same_state(saved[key], again[key]), key
+    assert chunk_rows(tmp_path / "r") == chunks == {"000000000000-000000000700.npy": 700}  # nothing new to write
+    buffer = loaded[0]
+    assert buffer.added == buffer.size == 700
+    assert torch.equal(buffer.data[0, :700], torch.from_numpy(np.load(tmp_path / "r" / "buffer" / next(iter(chunks)))))
 
 
 def test_resume_drops_rows_past_the_checkpoint_and_a_partial_line(td3, tmp_path):
@@ -98,10 +116,23 @@ def test_resume_with_more_steps_extends_a_finished_run(ddpg, tmp_path):
     assert [int(r["step"]) for r in rows(tmp_path / "r" / "metrics.csv")] == [200, 400, 600, 800, 1000]
 
 
-def test_resume_without_buffer_says_learning_restarts(ddpg, tmp_path, capsys):
-    run(ddpg, tmp_path, "r", "--total-timesteps", 1000, "--stop-after-step", 600)
-    train(ddpg, "--total-timesteps", 800, "--resume", str(tmp_path / "r" / "model.pt"))
-    assert "empty buffer" in capsys.readouterr().out
+def test_resume_without_a_buffer_refills_it_before_the_next_update(ddpg, tmp_path, capsys, monkeypatch):
+    """A checkpoint made with --no-save-buffer: the resumed run says so in one line, then acts with the
+    resumed policy and its exploration noise for --learning-starts steps before the next update."""
+    run(ddpg, tmp_path, "r", "--total-timesteps", 1400, "--stop-after-step", 600, "--no-save-buffer")
+    assert torch.load(tmp_path / "r" / "model.pt", weights_only=False)["buffer"] is None
+    assert not (tmp_path / "r" / "buffer").exists()
+    sizes, uniform = [], []
+    sample = ddpg.ReplayBuffer.sample
+    monkeypatch.setattr(ddpg.ReplayBuffer, "sample", lambda self, *a: (sizes.append(self.size), sample(self, *a))[1])
+    real_act = ddpg.act
+    monkeypatch.setattr(ddpg, "act", lambda *a, **k: (uniform.append(k.get("noise", a[2] if len(a) > 2 else 0)), real_act(*a, **k))[1])
+    capsys.readouterr()
+    train(ddpg, "--total-timesteps", 1400, "--resume", str(tmp_path / "r" / "model.pt"))
+    out = capsys.readouterr().out
+    assert "refilling it with 300 steps of the resumed policy" in out
+    assert len(sizes) == 1400 - 600 - 300 and min(sizes) == 301  # the first update after 300 refill steps
+    assert len([n for n in uniform if n > 0]) == 800  # every step after the resume acted with the policy and its noise
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
@@ -120,6 +151,24 @@ def test_a_signal_leaves_a_checkpoint_and_a_valid_csv(ddpgpp, tmp_path, sig):
     lines = assert_valid_csv(metrics, ddpgpp.COLUMNS)
     ckpt = torch.load(tmp_path / "r" / "model.pt", weights_only=False)
     assert ckpt["step"] >= int(lines[-1].split(",")[0]) > 300
+
+
+def test_a_repeated_sigterm_still_stops_cleanly(td3, tmp_path, monkeypatch):
+    """SIGTERM twice (a scheduler's signal to the process and to its group): the same clean stop, with its
+    final rows and checkpoint."""
+    real_evaluate = td3.evaluate
+
+    def evaluate_then_two_sigterms(*args):
+        result = real_evaluate(*args)
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return result
+
+    monkeypatch.setattr(td3, "evaluate", evaluate_then_two_sigterms)
+    with pytest.raises(SystemExit) as exit:
+        run(td3, tmp_path, "r", "--total-timesteps", 2000)
+    assert "stopped by SIGTERM at step 400" in exit.value.code
+    assert torch.load(tmp_path / "r" / "model.pt", weights_only=False)["step"] == 400
 
 
 def test_a_second_ctrl_c_exits_at_once(ddpgpp, tmp_path, monkeypatch):
@@ -141,23 +190,50 @@ def test_a_second_ctrl_c_exits_at_once(ddpgpp, tmp_path, monkeypatch):
     assert signal.getsignal(signal.SIGINT) == handler_before  # the run restored the caller's handler
 
 
-def test_rolling_checkpoint_is_atomic(td3, tmp_path, monkeypatch):
-    """A kill while a checkpoint is written leaves the previous one whole and loadable."""
-    real_save, calls = torch.save, []
+@pytest.mark.parametrize("where", ["chunk-half-written", "chunk-written", "model-half-written", "model-written",
+                                   "after-the-rename"])
+def test_a_kill_during_a_checkpoint_leaves_a_checkpoint_that_resumes_exactly(td3, tmp_path, monkeypatch, where):
+    """Killed at each point of the rolling checkpoint at step 800 (a half-written chunk, the chunk written but
+    not named, a half-written model.pt, model.pt written but not renamed, renamed but the old chunks not yet
+    cleaned up): the checkpoint on disk loads, and resuming from it gives the uninterrupted run's metrics."""
+    run(td3, tmp_path, "whole", "--total-timesteps", 1200, "--checkpoint-every", 400)
+    real_replace, real_save, real_np_save, calls = os.replace, torch.save, np.save, {"replace": 0}
 
-    def save_then_die(obj, path, *args, **kwargs):
-        calls.append(path)
-        if len(calls) == 2:
-            with open(path, "wb") as f:
-                f.write(b"half a checkpoint")
-            raise KeyboardInterrupt  # killed mid-write
-        real_save(obj, path, *args, **kwargs)
+    def die_half_way(f):  # once the first checkpoint (step 400) has renamed its chunk and its model.pt
+        if calls["replace"] >= 2:
+            f.write(b"half")
+            raise KeyboardInterrupt
 
-    monkeypatch.setattr(torch, "save", save_then_die)
+    def np_save(f, rows):
+        die_half_way(f)
+        real_np_save(f, rows)
+
+    def torch_save(obj, f, *a, **k):
+        die_half_way(f)
+        real_save(obj, f, *a, **k)
+
+    def replace(src, dst):
+        calls["replace"] += 1
+        number = {"chunk-written": 3, "model-written": 4}.get(where)
+        if calls["replace"] == number:
+            raise KeyboardInterrupt
+        real_replace(src, dst)
+        if where == "after-the-rename" and calls["replace"] == 4:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", replace)
+    if where == "chunk-half-written":
+        monkeypatch.setattr(np, "save", np_save)
+    if where == "model-half-written":
+        monkeypatch.setattr(torch, "save", torch_save)
     with pytest.raises(KeyboardInterrupt):
-        run(td3, tmp_path, "r", "--total-timesteps", 1000, "--checkpoint-every", 400)
+        run(td3, tmp_path, "r", "--total-timesteps", 1200, "--checkpoint-every", 400)
     monkeypatch.undo()
-    assert torch.load(tmp_path / "r" / "model.pt", weights_only=False)["step"] == 400
+    ckpt = torch.load(tmp_path / "r" / "model.pt", weights_only=False)
+    assert ckpt["step"] == (800 if where == "after-the-rename" else 400)
+    train(td3, "--total-timesteps", 1200, "--resume", str(tmp_path / "r" / "model.pt"), "--checkpoint-every", 400)
+    assert rows(tmp_path / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
+    assert set(chunk_rows(tmp_path / "r")) == {name for *_, name in torch.load(tmp_path / "r" / "model.pt", weights_only=False)["buffer"]["chunks"]}
 
 
 @pytest.fixture
@@ -222,27 +298,39 @@ def test_resume_refuses_a_checkpoint_of_another_file(ddpg, td3, tmp_path):
     assert "algo 'ddpg'" in str(error.value.code) and "'td3'" in str(error.value.code)
 
 
+def add_row(buffer, i):
+    """Transition i of both seeds (seed k's observation i + 100 k)."""
+    buffer.add(np.array([[i], [i + 100]]), np.zeros((2, 1)), np.array([i, i]), np.zeros(2), np.array([[i + 1], [i + 101]]))
+
+
 @pytest.mark.parametrize("capacity", [3, 5, 10])
-def test_buffer_state_survives_a_change_of_capacity(algo, capacity):
-    """A saved, wrapped buffer restores as it was, or under another capacity as its newest rows in order."""
-    buffer = algo.ReplayBuffer(5, 1, 1, "cpu")
-    for i in range(7):  # rows 2..6 remain, the write position at 2
-        buffer.add(np.array([i]), np.array([0.0]), float(i), False, np.array([i + 1]))
-    restored = algo.ReplayBuffer(capacity, 1, 1, "cpu")
-    restored.load_state_dict(buffer.state_dict())
-    kept = [2.0, 3.0, 4.0, 5.0, 6.0][-capacity:]
+def test_buffer_chunks_restore_under_any_capacity(algo, capacity, tmp_path):
+    """A wrapped buffer written in two chunks restores as it was, or under another capacity as its newest
+    rows, each transition t in row t % capacity, for each seed; the next transition replaces the oldest."""
+    buffer, folders, chunks = algo.ReplayBuffer(2, 5, 1, 1, "cpu"), [tmp_path / "s0", tmp_path / "s1"], [[], []]
+    for folder in folders:  # each seed's run folder
+        folder.mkdir()
+    for i in range(7):  # transitions 2..6 remain in the ring
+        add_row(buffer, i)
+        if i in (3, 6):
+            chunks = [algo.save_chunk(folders[k], buffer, k, chunks[k], 0 if i == 3 else 4) for k in (0, 1)]
+    assert [c[:2] for c in chunks[0]] == [[0, 4], [4, 7]]
+    restored = algo.ReplayBuffer(2, capacity, 1, 1, "cpu")
+    kept_layout = algo.load_buffer(folders, restored, [{"chunks": c, "added": 7, "capacity": 5} for c in chunks])
+    kept = list(range(7))[-min(capacity, 5):]  # what the ring held, or its newest that fit
+    assert kept_layout == (capacity == 5) and restored.size == len(kept)
     if capacity == 5:
-        assert torch.equal(restored.data, buffer.data) and restored.ptr == buffer.ptr
-    else:
-        assert restored.data[:restored.size, 0].tolist() == kept and restored.ptr == len(kept) % capacity
-    restored.add(np.array([7]), np.array([0.0]), 7.0, False, np.array([8]))  # replaces the oldest row, if full
-    values = sorted(restored.data[:restored.size, 0].tolist())
-    assert values == sorted(kept + [7.0])[-capacity:]
+        assert torch.equal(restored.data, buffer.data) and restored.added == 7
+    for k in (0, 1):
+        rows = restored.data[k, [t % capacity for t in kept] if capacity == 5 else range(len(kept)), 0].tolist()
+        assert rows == [t + 100 * k for t in kept]
+    add_row(restored, 7)
+    assert sorted(restored.data[0, :restored.size, 0].tolist()) == sorted(kept + [7])[-capacity:]
 
 
 def test_soft_update_records_no_autograd_history(algo):
     """Polyak steps on the targets must not build a graph (it grew by about 7 KB a step, without end)."""
-    online, target = algo.Critic(3, 1, 8, 2), algo.Critic(3, 1, 8, 2)
+    online, target = (algo.Critic(3, 1, 8, 2, [torch.Generator().manual_seed(s)]) for s in (0, 1))
     target.requires_grad_(False)
     for _ in range(3):
         algo.soft_update(target, online, 0.5)

@@ -1,14 +1,17 @@
 """run.sh: the experiment grids, the per-env settings, run names, skip/resume and the sbatch script.
 
 Nothing trains here: the grids are read from --dry-run, and the runs that are launched go to a
-copy of run.sh whose .venv/bin/python is a stub that only records its arguments."""
+copy of run.sh with a python stub that only records its arguments. run.sh is given the interpreter
+that runs the tests ($PYTHON), whatever `python` on PATH is."""
 import os
 import shlex
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_SH = ROOT / "run.sh"
@@ -18,21 +21,21 @@ HEADER = ("step,time,sps,train_return,train_length,train_episodes,eval_return,ev
 
 def run_sh(*args, script=RUN_SH, check=True, env=None):
     result = subprocess.run(["bash", str(script), *map(str, args)], capture_output=True, text=True, timeout=60,
-                            env={**os.environ, **(env or {})})
+                            env={**os.environ, "PYTHON": sys.executable, **(env or {})})
     if check:
         assert result.returncode == 0, result.stderr
     return result
 
 
-def commands(*args):
-    """The runs of a --dry-run: one dict of flags (plus 'file') per command line."""
+def processes(*args):
+    """The processes of a --dry-run: one dict of flags (plus 'python' and 'file') per command line."""
     out = run_sh(args[0], "--dry-run", *args[1:]).stdout
-    runs = []
+    found = []
     for line in out.splitlines():
         if line.startswith("#"):
             continue
         words = shlex.split(line)
-        flags, i = {"file": Path(words[1]).name}, 2
+        flags, i = {"python": words[0], "file": Path(words[1]).name}, 2
         while i < len(words):
             key, _, value = words[i][2:].partition("=")
             if value or i + 1 == len(words) or words[i + 1].startswith("--"):
@@ -41,8 +44,15 @@ def commands(*args):
             else:
                 flags[key] = words[i + 1]
                 i += 2
-        runs.append(flags)
-    return runs
+        found.append(flags)
+    return found
+
+
+def commands(*args):
+    """The runs of a --dry-run, one dict of flags per seed: each process's --seed .. --seed + --num-seeds - 1,
+    its --run-name with {seed} filled in."""
+    return [{**p, "seed": str(seed), "run-name": p["run-name"].replace("{seed}", str(seed))}
+            for p in processes(*args) for seed in range(int(p["seed"]), int(p["seed"]) + int(p["num-seeds"]))]
 
 
 def write_run(folder, steps, total, eval_last=True, checkpoint=False):
@@ -122,7 +132,24 @@ def test_jobs_threads_and_extra_flags():
     assert all(r["device"] == "cuda" and r["save-buffer"] is True for r in commands("smoke", "--", "--device", "cuda", "--save-buffer"))
 
 
+def test_seeds_pack_into_processes_of_k(tmp_path):
+    """--seeds-per-process K: each grid cell's seeds 1..N in processes of K consecutive seeds (the last one
+    smaller), --num-seeds and a --run-name with {seed}; every seed exactly once."""
+    for k, sizes in ((1, [1] * 10), (4, [4, 4, 2]), (10, [10]), (16, [10])):
+        found = processes("propensity", "--seeds-per-process", k, "--output-dir", tmp_path)
+        by_method = {}
+        for p in found:
+            by_method.setdefault(p["run-name"], []).append((int(p["seed"]), int(p["num-seeds"])))
+        assert len(by_method) == 3 and all(p["run-name"].endswith("__s{seed}") for p in found)
+        for groups in by_method.values():
+            assert [n for _, n in groups] == sizes
+            assert [s for first, n in groups for s in range(first, first + n)] == list(range(1, 11))
+    assert run_sh("quick", "--seeds-per-process", 0, "--dry-run", check=False).returncode == 1
+
+
 def test_skip_resume_and_move_aside(tmp_path):
+    """Within a process's seeds: finished ones are skipped, the rest run in groups of consecutive seeds of
+    one state (a checkpoint: resumed; stale or new: started), each group one command."""
     d = tmp_path / "smoke__Pendulum-v1__ddpgpp__s"
     write_run(Path(f"{d}1"), 2000, 2000)                           # finished: skipped
     write_run(Path(f"{d}2"), 1000, 2000, checkpoint=True)          # unfinished, checkpoint: resumed
@@ -130,25 +157,33 @@ def test_skip_resume_and_move_aside(tmp_path):
     write_run(Path(f"{d}3"), 2000, 2000, eval_last=False)          # no final eval, no checkpoint: moved aside
     out3 = run_sh("smoke", "--seeds", 4, "--output-dir", tmp_path, "--dry-run").stdout
     assert f"# skip {d}1: finished" in out
-    assert "--run-name smoke__Pendulum-v1__ddpgpp__s1 " not in out
-    resume = [line for line in out.splitlines() if "__s2 " in line]
-    assert len(resume) == 1 and resume[0].endswith(f"--resume {d}2/model.pt")
+    groups = [(int(p["seed"]), int(p["num-seeds"]), p.get("resume")) for p in processes("smoke", "--seeds", 4, "--output-dir", tmp_path)]
+    assert groups == [(2, 1, f"{d}{{seed}}/model.pt"), (3, 2, None)]
     assert out.count("--resume") == 1
     assert f"# move aside {d}3: unfinished, no checkpoint" in out3
-    assert "--run-name smoke__Pendulum-v1__ddpgpp__s3 " in out3 and "--run-name smoke__Pendulum-v1__ddpgpp__s4 " in out3
     assert Path(f"{d}3/metrics.csv").exists()                      # a dry run moves nothing
+
+
+def test_seeds_resume_together_only_from_one_step(tmp_path):
+    """Checkpoints at steps 1000, 1000, 2000 and a new seed: three groups, each one process."""
+    d = tmp_path / "smoke__Pendulum-v1__ddpgpp__s"
+    for seed, step in ((1, 1000), (2, 1000), (3, 1500)):
+        write_run(Path(f"{d}{seed}"), step, 2000)
+        torch.save({"step": step}, Path(f"{d}{seed}") / "model.pt")
+    groups = [(int(p["seed"]), int(p["num-seeds"]), "resume" in p) for p in processes("smoke", "--seeds", 4, "--output-dir", tmp_path)]
+    assert groups == [(1, 2, True), (3, 1, True), (4, 1, False)]
 
 
 @pytest.fixture
 def fake_kit(tmp_path):
-    """A copy of run.sh whose python stub, instead of training, writes its arguments to
-    $OUT_ARGS/<its --run-name> (or $OUT_ARGS/test) and prints "stub ran"."""
+    """A copy of run.sh beside a python stub (its $PYTHON) that, instead of training, writes its arguments to
+    $OUT_ARGS/seed-<its --seed> (or $OUT_ARGS/test) and prints "stub ran"."""
     kit = tmp_path / "kit"
     (kit / ".venv" / "bin").mkdir(parents=True)
     shutil.copy(RUN_SH, kit / "run.sh")
     stub = kit / ".venv" / "bin" / "python"
     stub.write_text('#!/usr/bin/env bash\nname=test args=("$@")\n'
-                    'for i in "${!args[@]}"; do [[ ${args[i]} == --run-name ]] && name=${args[i + 1]}; done\n'
+                    'for i in "${!args[@]}"; do [[ ${args[i]} == --seed ]] && name=seed-${args[i + 1]}; done\n'
                     'echo "$@" > "$OUT_ARGS/$name"\necho "stub ran"\n')
     stub.chmod(0o755)
     (tmp_path / "args").mkdir()
@@ -161,44 +196,77 @@ def test_local_run_skips_resumes_and_moves_aside(fake_kit, tmp_path):
     write_run(Path(f"{d}2"), 1000, 2000, checkpoint=True)
     write_run(Path(f"{d}3"), 1000, 2000)
     result = run_sh("smoke", "--seeds", 4, "--jobs", 2, "--output-dir", out, script=fake_kit / "run.sh",
-                    env={"OUT_ARGS": str(tmp_path / "args")})
-    assert "4 runs: 1 finished before, 3 ran, 0 failed or stopped" in result.stdout
+                    env={"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(fake_kit / ".venv" / "bin" / "python")})
+    assert "4 runs in 1 processes: 1 finished before, 3 started, 0 processes failed or stopped" in result.stdout
     ran = {p.name: p.read_text().split() for p in (tmp_path / "args").iterdir()}
-    assert sorted(ran) == [f"smoke__Pendulum-v1__ddpgpp__s{i}" for i in (2, 3, 4)]
-    assert ran["smoke__Pendulum-v1__ddpgpp__s2"][-2:] == ["--resume", f"{d}2/model.pt"]
-    assert "--resume" not in ran["smoke__Pendulum-v1__ddpgpp__s3"] + ran["smoke__Pendulum-v1__ddpgpp__s4"]
+    assert sorted(ran) == ["seed-2", "seed-3"]  # seed 2 resumed alone, then seeds 3-4 together
+    assert ran["seed-2"][-2:] == ["--resume", f"{d}{{seed}}/model.pt"] and "--resume" not in ran["seed-3"]
+    assert ran["seed-3"][ran["seed-3"].index("--num-seeds") + 1] == "2"
     assert len(list(out.glob("smoke__Pendulum-v1__ddpgpp__s3.stale-*"))) == 1
-    assert (Path(f"{d}4") / "run.log").read_text() == "stub ran\n"
-    assert ran["smoke__Pendulum-v1__ddpgpp__s4"][0].endswith("kit/ddpgpp.py")
+    assert (Path(f"{d}3") / "run.log").read_text() == (Path(f"{d}4") / "run.log").read_text() == "stub ran\n"
+    assert (Path(f"{d}2") / "run.log").read_text() == "stub ran\n"
+    assert ran["seed-3"][0].endswith("kit/ddpgpp.py")
 
 
-def test_sbatch_script(tmp_path):
+def test_the_python_it_runs(fake_kit, tmp_path):
+    """$PYTHON, else an active venv's, else a conda env's, else the checkout's .venv, else python3: as an
+    absolute path in the commands (and so in the SLURM script)."""
+    venv, conda = tmp_path / "venv", tmp_path / "conda"
+    for prefix in (venv, conda):
+        (prefix / "bin").mkdir(parents=True)
+        shutil.copy(fake_kit / ".venv" / "bin" / "python", prefix / "bin" / "python")
+    plain = {k: v for k, v in os.environ.items() if k not in ("PYTHON", "VIRTUAL_ENV", "CONDA_PREFIX")}
+
+    def python(**env):
+        result = subprocess.run(["bash", str(fake_kit / "run.sh"), "smoke", "--dry-run", "--output-dir", str(tmp_path)],
+                                capture_output=True, text=True, env={**plain, **env}, cwd=tmp_path, timeout=60)
+        return shlex.split(result.stdout.splitlines()[-1])[0]
+
+    assert python(PYTHON="/opt/some/python", VIRTUAL_ENV=str(venv)) == "/opt/some/python"
+    assert python(PYTHON="rel/python") == f"{tmp_path}/rel/python"
+    assert python(VIRTUAL_ENV=str(venv), CONDA_PREFIX=str(conda)) == f"{venv}/bin/python"
+    assert python(CONDA_PREFIX=str(conda)) == f"{conda}/bin/python"
+    assert python() == str(fake_kit / ".venv" / "bin" / "python")
+    shutil.rmtree(fake_kit / ".venv")
+    found = python()
+    assert found.startswith("/") and Path(found).name.startswith("python3")
+
+
+@pytest.mark.parametrize("per_process, tasks", [(1, 36), (2, 18)])
+def test_sbatch_script(tmp_path, per_process, tasks):
+    """One array task per process of --seeds-per-process seeds, each a launch_pack line with the run folder
+    template, its seeds and the command, run by the interpreter run.sh was given."""
     script = run_sh("table1", "--seeds", 2, "--slurm", "--dry-run", "--output-dir", tmp_path, "--partition", "gpu",
-                    "--time", "12:00:00", "--mem", "8G", "--account", "rl", "--cpus-per-task", 4).stdout
+                    "--time", "12:00:00", "--mem", "8G", "--account", "rl", "--cpus-per-task", 4,
+                    "--seeds-per-process", per_process).stdout
     lines = script.splitlines()
     assert lines[0] == "#!/usr/bin/env bash"
-    for line in ("#SBATCH --array=0-35", "#SBATCH --signal=B:TERM@300", "#SBATCH --requeue", "#SBATCH --partition=gpu",
+    for line in (f"#SBATCH --array=0-{tasks - 1}", "#SBATCH --signal=B:TERM@300", "#SBATCH --requeue", "#SBATCH --partition=gpu",
                  "#SBATCH --time=12:00:00", "#SBATCH --mem=8G", "#SBATCH --account=rl", "#SBATCH --cpus-per-task=4",
                  f"#SBATCH --output={tmp_path}/slurm-%A_%a.out"):
         assert line in lines
-    assert 'exec "$@" >> "$dir/run.log" 2>&1' in script
-    tasks = [line.strip() for line in lines if line.strip()[:1].isdigit() and ") launch " in line]
-    assert [int(t.split(")")[0]) for t in tasks] == list(range(36))
-    for t in tasks:
+    assert "launch_pack ()" in script and "tee -ia" in script
+    found = [line.strip() for line in lines if line.strip()[:1].isdigit() and ") launch_pack " in line]
+    assert [int(t.split(")")[0]) for t in found] == list(range(tasks))
+    seeds = set()
+    for t in found:
         words = shlex.split(t.split(") ", 1)[1].rstrip(";"))
-        assert words[0] == "launch" and words[1] == f"{tmp_path}/{words[words.index('--run-name') + 1]}"
-        assert words[2] == words[words.index("--total-timesteps") + 1]
-        assert words[3].endswith("python") and words[4].endswith(".py") and words[words.index("--threads") + 1] == "4"
+        total, template, first, count = words[1:5]
+        assert words[0] == "launch_pack" and template.endswith("__s{seed}") and template.startswith(f"{tmp_path}/")
+        assert total == words[words.index("--total-timesteps") + 1] and int(count) == per_process
+        assert words[5] == sys.executable and words[6].endswith(".py") and words[words.index("--threads") + 1] == "4"
+        seeds |= {(template, s) for s in range(int(first), int(first) + int(count))}
+    assert len(seeds) == 36
     assert subprocess.run(["bash", "-n"], input=script, text=True).returncode == 0
-    bare = run_sh("smoke", "--slurm", "--dry-run").stdout
+    bare = run_sh("smoke", "--slurm", "--dry-run", "--seeds-per-process", 1).stdout
     assert "#SBATCH --array=0-1" in bare and "--partition" not in bare and "--time" not in bare
-    assert "#SBATCH --array=0-1%1" in run_sh("smoke", "--slurm", "--dry-run", "--jobs", 1).stdout
+    assert "#SBATCH --array=0-1%1" in run_sh("smoke", "--slurm", "--dry-run", "--jobs", 1, "--seeds-per-process", 1).stdout
 
 
 def test_sbatch_task_skips_a_finished_run(tmp_path):
     write_run(tmp_path / "smoke__Pendulum-v1__ddpgpp__s2", 2000, 2000)
     script = tmp_path / "job.sh"
-    script.write_text(run_sh("smoke", "--slurm", "--dry-run", "--output-dir", tmp_path).stdout)
+    script.write_text(run_sh("smoke", "--slurm", "--dry-run", "--output-dir", tmp_path, "--seeds-per-process", 1).stdout)
     result = subprocess.run(["bash", str(script)], env={**os.environ, "SLURM_ARRAY_TASK_ID": "1"},
                             capture_output=True, text=True, timeout=30)
     assert result.returncode == 0 and "skip" in result.stdout and "finished" in result.stdout
@@ -208,11 +276,12 @@ def test_help_test_bench_and_errors(fake_kit, tmp_path):
     text = run_sh("--help").stdout
     for word in ("table1", "delay", "propensity", "adroit", "ablation", "quick", "smoke", "test", "bench", "--seeds",
                  "--steps", "--env", "--env-version", "--jobs", "--output-dir", "--dry-run", "--slurm", "--partition",
-                 "--time", "--mem", "--account", "--cpus-per-task", "run.log"):
+                 "--time", "--mem", "--account", "--cpus-per-task", "run.log", "mid", "--seeds-per-process", "$PYTHON"):
         assert word in text
     bench = run_sh("bench", "--bogus", check=False)
     assert bench.returncode == 1 and "bench takes" in bench.stderr
-    run_sh("test", "-k", "x", script=fake_kit / "run.sh", env={"OUT_ARGS": str(tmp_path / "args")})
+    run_sh("test", "-k", "x", script=fake_kit / "run.sh", env={"OUT_ARGS": str(tmp_path / "args"),
+                                                                "PYTHON": str(fake_kit / ".venv" / "bin" / "python")})
     assert (tmp_path / "args" / "test").read_text().split() == ["-m", "pytest", "-n", "2", "-q", "-k", "x"]
     assert run_sh("nosuch", "--dry-run", check=False).returncode == 1
     assert run_sh("quick", "--seeds", 0, "--dry-run", check=False).returncode == 1

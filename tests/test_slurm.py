@@ -8,6 +8,7 @@ import re
 import shutil
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -128,7 +129,8 @@ def wait_for(job, env, seconds):
 
 def submit(out, env):
     result = subprocess.run(["bash", str(ROOT / "run.sh"), "smoke", "--slurm", "--output-dir", str(out), "--",
-                             "--eval-episodes", "2"], capture_output=True, text=True, timeout=60, env=env)
+                             "--eval-episodes", "2"], capture_output=True, text=True, timeout=60,
+                            env={**env, "PYTHON": sys.executable})
     assert result.returncode == 0, result.stdout + result.stderr
     return re.search(r"submitted array job (\d+)", result.stdout).group(1)
 
@@ -136,8 +138,8 @@ def submit(out, env):
 def test_slurm_array_runs_and_skips(slurm, tmp_path):
     out = tmp_path / "runs"
     job = submit(out, slurm)
-    # preempt task 0 once it has logged a row: SLURM sends SIGTERM (the run checkpoints) and requeues
-    # the task, which then resumes from the checkpoint
+    # the grid's two seeds are one process, one array task; preempt it once it has checkpointed: SLURM
+    # sends SIGTERM (the run checkpoints) and requeues the task, which then resumes from the checkpoints
     first = out / "smoke__Pendulum-v1__ddpgpp__s1"
     deadline = time.time() + 120
     while time.time() < deadline and not (first / "model.pt").exists():
@@ -157,9 +159,9 @@ def test_slurm_array_runs_and_skips(slurm, tmp_path):
         header, last = rows[0].split(","), rows[-1].split(",")
         assert last[0] == "2000" and last[header.index("eval_return")] != "", logs
     assert requeue.returncode == 0, requeue.stderr
-    assert re.search(r"resumed .* at step [1-9]", (first / "run.log").read_text()), logs
-    # submitted again, each task finds its run finished and skips it
+    for seed in (1, 2):
+        assert re.search(r"resumed .* at step [1-9]", (out / f"smoke__Pendulum-v1__ddpgpp__s{seed}" / "run.log").read_text()), logs
+    # submitted again, the task finds both seeds finished and skips them
     again = submit(out, slurm)
     assert wait_for(again, slurm, 60)
-    for task in (0, 1):
-        assert "finished" in (out / f"slurm-{again}_{task}.out").read_text()
+    assert (out / f"slurm-{again}_0.out").read_text().count("finished") == 2
