@@ -320,12 +320,12 @@ def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=4):
     z[:n] = 1  # 1: buffer, 0: actor
     penalty = x.new_full((dim + 1, 1), 2 * l2)
     penalty[-1] = 1e-6
-    w, ridge, xt = x.new_zeros(*x.shape[:-2], dim + 1, 1), torch.diag(penalty[:, 0]), x.mT / (2 * n)
-    for _ in range(steps):  # Newton (IRLS): w <- w - H^-1 g
+    w, ridge, xt = x.new_zeros(len(x), dim + 1, 1), torch.diag(penalty[:, 0]), x.mT / (2 * n)
+    for _ in range(steps):  # Newton (IRLS): w <- w - H^-1 g, H symmetric positive definite
         p = torch.sigmoid(x @ w)
-        grad = xt @ (p - z) + penalty * w  # (1/2n) X^T (p - z) + 2 l2 w
-        hess = (xt * (p * (1 - p)).mT) @ x + ridge  # (1/2n) X^T diag(p (1-p)) X + 2 l2 I
-        w = w - torch.linalg.solve_ex(hess, grad).result
+        grad = torch.baddbmm(penalty * w, xt, p - z)  # (1/2n) X^T (p - z) + 2 l2 w
+        hess = torch.baddbmm(ridge, xt * torch.addcmul(p, p, p, value=-1).mT, x)  # (1/2n) X^T diag(p (1-p)) X + 2 l2 I
+        w = w - torch.cholesky_solve(grad, torch.linalg.cholesky_ex(hess).L)
     logits = (x @ w)[..., 0]
     accuracy = ((logits > 0) == (z[:, 0] > 0)).float().mean(-1)
     logit = logits[..., :n]
@@ -333,7 +333,7 @@ def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=4):
     ratio = torch.exp(logit.min(-1, keepdim=True).values - logit)
     lowest = ratio.min(-1, keepdim=True).values
     spread = 1 - lowest
-    beta_tilde = torch.where(spread > 1e-6, (ratio - lowest) / spread.clamp(min=1e-6), torch.ones_like(ratio))
+    beta_tilde = torch.where(spread > 1e-6, (ratio - lowest) / spread.clamp(min=1e-6), 1.0)
     beta_mean = torch.exp((-logit).clamp(max=80)).mean(-1)
     return beta_tilde, accuracy, beta_mean
 

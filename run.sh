@@ -18,7 +18,7 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 usage() {
   cat <<'EOF'
 usage: ./run.sh EXPERIMENT [options] [-- extra flags for every run]
-       ./run.sh test [pytest args]      ./run.sh bench [--env E] [--runs N] [--steps N] [-- FLAGS]
+       ./run.sh test [pytest args]      ./run.sh bench [--env E] [--rounds N] [--ks 'K ...'] [--cleanrl DIR] [-- FLAGS]
 
 Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
   table1      HalfCheetah Walker2d Hopper Humanoid Ant Swimmer x ddpg td3 ddpgpp, 10 seeds (Table 1)
@@ -35,11 +35,13 @@ Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
               (td3 and ddpgpp at 100k: the first 100k steps of the 300k runs, the same computation)
   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
   test        the test suite: python -m pytest -n 2 -q [pytest args]
-  bench       speed: SPS after learning starts of each file at batch 100 and 256 on Hopper-v4 (median
-              of 5 runs, round-robin), FLOPs per step, the fp32 matmul roofline, each file's floor
-              (8-wide networks, batch 1) and the propensity classifier's paired cost; options --env
-              --runs --steps, and -- FLAGS for every run (e.g. -- --device cuda --compile)
-
+  bench       speed: seed-steps per second after learning starts of each file (and ddpgpp.py
+              --propensity) at batch 100 and 256 on Hopper-v4 for K = 1 2 4 8 16 seeds in one
+              process (median of 3 rounds, round-robin), the matmul FLOPs of a seed-step, the
+              cost of --propensity and of the per-seed random streams at each K, and
+              torch.set_flush_denormal on and off; options --env --rounds --steps --ks --batches,
+              --cleanrl DIR (CleanRL's td3_continuous_action.py and its .venv in DIR, timed in the
+              same rounds), and -- FLAGS for every run (e.g. -- --device cuda)
 The paper's per-env settings (Appendix A): learning starts 10000 for HalfCheetah and Ant, else
 1000; learning rate 1e-4 for Humanoid (else each file's default); 3M steps for Hopper, 10M for the
 rest. Every run gets learning starts min(paper, steps/10), --eval-every min(5000, steps/10),
@@ -330,116 +332,160 @@ submit_slurm() {
   echo "submitted array job ${job%%;*} ($script): ${#TEMPLATES[@]} tasks, logs in $OUT/*/run.log"
 }
 
-# The speed benchmark: steps per second after learning starts (median of --runs short in-process
-# runs), FLOPs of one step (counted by torch), and this machine's fp32 matmul throughput
+# The speed benchmark: seed-steps per second after learning starts for K seeds in one process
+# (median of --rounds short in-process runs, taken round-robin), and the costs beside it
 bench() {
-  local env=Hopper-v4 runs=5 steps=600 starts=300
+  local env=Hopper-v4 rounds=3 steps=1200 starts=300 ks="1 2 4 8 16" batches="100 256" cleanrl=""
   while (($#)); do
     case $1 in
-      --env) env=$2; shift ;; --runs) runs=$2; shift ;; --steps) steps=$2; shift ;; --learning-starts) starts=$2; shift ;;
+      --env|--rounds|--steps|--learning-starts|--ks|--batches|--cleanrl) (($# >= 2)) || die "$1 needs a value" ;;&
+      --env) env=$2; shift ;; --rounds) rounds=$2; shift ;; --steps) steps=$2; shift ;; --learning-starts) starts=$2; shift ;;
+      --ks) ks=$2; shift ;; --batches) batches=$2; shift ;; --cleanrl) cleanrl=$2; shift ;;
       --) shift; break ;;
-      *) die "bench takes --env ENV --runs N --steps N --learning-starts N [-- flags for every run], got $1" ;;
+      *) die "bench takes --env ENV --rounds N --steps N --learning-starts N --ks 'K ...' --batches 'B ...' --cleanrl DIR [-- flags for every run], got $1" ;;
     esac
     shift
   done
   cd "$KIT"
-  "$PY" - "$env" "$runs" "$steps" "$starts" "$@" <<'EOF'
-import csv, importlib.util, io, contextlib, statistics, sys, tempfile, time
+  "$PY" - "$env" "$rounds" "$steps" "$starts" "$ks" "$batches" "$cleanrl" "$@" <<'EOF'
+import csv, importlib.util, io, contextlib, os, statistics, subprocess, sys, tempfile, time
 from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-env, runs, steps, starts = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-extra = sys.argv[5:]
-root = Path.cwd()
+env, rounds, steps, starts = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+ks, batches, cleanrl, extra = [int(k) for k in sys.argv[5].split()], sys.argv[6].split(), sys.argv[7], sys.argv[8:]
 modules = {}
 
 
 def load(name):
     if name not in modules:
-        spec = importlib.util.spec_from_file_location(f"bench_{name}", root / f"{name}.py")
+        spec = importlib.util.spec_from_file_location(f"bench_{name}", Path.cwd() / f"{name}.py")
         modules[name] = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(modules[name])
     return modules[name]
 
 
-def train(name, flags, total, out):
-    """One quiet in-process run; returns the run folder."""
+def train(name, flags, total, out, log_every):
+    """One quiet in-process run; returns its first seed's metrics rows."""
     argv = ["--env", env, "--total-timesteps", str(total), "--learning-starts", str(starts), "--eval-every", str(10**9),
-            "--eval-episodes", "1", "--log-every", str((total - starts) // 4), "--no-save-model",
-            "--output-dir", out, "--run-name", f"r{time.time_ns()}", *flags, *extra]
+            "--eval-episodes", "1", "--log-every", str(log_every), "--no-save-model",
+            "--output-dir", out, "--run-name", f"r{time.time_ns()}__s{{seed}}", *flags, *extra]
     with contextlib.redirect_stdout(io.StringIO()):
-        return Path(load(name).main(argv)["run_dir"])
+        run_dir = Path(load(name).main(argv)["run_dir"])
+    with open(run_dir / "metrics.csv") as f:
+        return list(csv.DictReader(f))
 
 
-def matmul_gflops(n=256, reps=300):
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    for _ in range(20):
-        a @ b
-    t = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
+def seed_sps(name, flags, k, out):
+    """Seed-steps per second after learning starts: K times the median step rate of the rows past the burn-in
+    (the first of them left out), in a run of steps/K steps (at least 100)."""
+    n = max(100, steps // k)
+    rows = [r for r in train(name, flags + ["--num-seeds", str(k)], starts + n, out, max(n // 4, 1)) if int(r["step"]) > starts]
+    return k * statistics.median(float(r["sps"]) for r in rows[1:] or rows)
 
 
-configs = [(name, flags + ["--batch-size", str(batch)], label)
-           for batch in (100, 256)
-           for name, flags, label in (("ddpg", [], "ddpg.py"), ("td3", [], "td3.py"), ("ddpgpp", [], "ddpgpp.py"),
-                                      ("ddpgpp", ["--propensity"], "ddpgpp.py --propensity"))]
-# Each file's floor: the same loop with 8-wide networks at batch 1, so (almost) no matmul work is left
-FILES = ("ddpg", "td3", "ddpgpp")
-configs += [(name, ["--hidden-size", "8", "--batch-size", "1"], f"{name}.py --hidden-size 8 (floor)") for name in FILES]
-random_phase = []  # SPS of the burn-in (env steps and buffer adds, no update), from the floor runs
+def cleanrl_sps(batch):
+    """CleanRL's td3_continuous_action.py in its own venv, same env, batch, learning starts and threads: the
+    training rate from the wall times of two runs that differ only in their length."""
+    times = []
+    for n in (300, 300 + steps):
+        with tempfile.TemporaryDirectory() as cwd:
+            t = time.perf_counter()
+            subprocess.run([f"{cleanrl}/.venv/bin/python", f"{cleanrl}/td3_continuous_action.py", "--env-id", env,
+                            "--total-timesteps", str(starts + n), "--learning-starts", str(starts), "--batch-size", batch,
+                            "--no-cuda"], cwd=cwd, env={**os.environ, "PYTHONPATH": cleanrl}, check=True, capture_output=True)
+            times.append(time.perf_counter() - t)
+    return steps / (times[1] - times[0])
 
 
-def median_sps(name, flags, out):
-    with open(train(name, flags, starts + steps, out) / "metrics.csv") as f:
-        rows = list(csv.DictReader(f))
-    if "--hidden-size" in flags:
-        random_phase.extend(float(r["sps"]) for r in rows if int(r["step"]) <= starts)
-    rows = [r for r in rows if int(r["step"]) > starts]
-    return statistics.median(float(r["sps"]) for r in rows[1:] or rows)
+def flush_ab(on, out):
+    """td3.py, batch 100, one seed: the step rate of its second --steps after the burn-in (when Adam's moments of
+    dead units have had time to decay), with denormals flushed (as the files do) or not."""
+    real = torch.set_flush_denormal
+    torch.set_flush_denormal = lambda flag: real(on)
+    try:
+        rows = train("td3", ["--batch-size", "100"], starts + 2 * steps, out, max(steps // 4, 1))
+    finally:
+        torch.set_flush_denormal = real
+    return statistics.median(float(r["sps"]) for r in rows if int(r["step"]) > starts + steps)
 
 
+FILES = [("ddpg", [], "ddpg.py"), ("td3", [], "td3.py"), ("ddpgpp", [], "ddpgpp.py"), ("ddpgpp", ["--propensity"], "ddpgpp.py --propensity")]
+configs = [(name, flags + ["--batch-size", b], label, b, k) for b in batches for name, flags, label in FILES for k in ks]
+sps, denormal, clean = {(label, b, k): [] for _, _, label, b, k in configs}, {True: [], False: []}, []
 with tempfile.TemporaryDirectory() as out:
-    peak_before = matmul_gflops()
+    for _ in range(rounds):  # round-robin, so that the machine's drift reaches every configuration alike
+        for name, flags, label, b, k in configs:
+            sps[label, b, k].append(seed_sps(name, flags, k, out))
+        for on in (True, False):
+            denormal[on].append(flush_ab(on, out))
+        if cleanrl:
+            clean.append(cleanrl_sps("100"))
     flops = {}
-    for name, flags, label in configs:
-        # FLOPs of one step after learning starts: the difference of two short runs, per extra step
-        counts = []
-        for total in (starts + 10, starts + 30):
-            with FlopCounterMode(display=False) as counter:
-                train(name, flags, total, out)
-            counts.append(counter.get_total_flops())
-        flops[label, flags[-1]] = (counts[1] - counts[0]) / 20
-    # Round-robin over the configurations, so the machine's drift reaches all of them alike
-    sps = {key: [] for key in flops}
-    for _ in range(runs):
-        for name, flags, label in configs:
-            sps[label, flags[-1]].append(median_sps(name, flags, out))
-    peak = (peak_before + matmul_gflops()) / 2
-print(f"\n{env}, {runs} runs of {steps} steps after {starts} random ones, torch {torch.__version__}, "
-      f"{torch.get_num_threads()} threads; fp32 256x256x256 matmul: {peak:.0f} GFLOP/s (mean of start and end)\n")
-print("| file | batch | SPS (median) | min-max | MFLOP / step | GFLOP/s | % of fp32 matmul |")
-print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
-for (label, batch), values in sps.items():
-    rate = statistics.median(values) * flops[label, batch] / 1e9
-    print(f"| {label} | {batch} | {statistics.median(values):.0f} | {min(values):.0f}-{max(values):.0f} | "
-          f"{flops[label, batch] / 1e6:.0f} | {rate:.0f} | {100 * rate / peak:.0f} % |")
-# Where a step's time goes: env and buffer alone (the burn-in), each file's floor, the matmul-sized rest
-env_time = 1 / statistics.median(random_phase)
-floors = {f"{name}.py": statistics.median(1 / v for v in sps[f"{name}.py --hidden-size 8 (floor)", "1"]) for name in FILES}
-print(f"\nenv step and buffer add alone (burn-in, no update): {1e3 * env_time:.2f} ms a step; each file's floor "
-      "(8-wide networks, batch 1): " + ", ".join(f"{label} {1e3 * t:.2f} ms" for label, t in floors.items()))
-for batch in ("100", "256"):
-    cost = sorted(a / b - 1 for a, b in zip(sps["ddpgpp.py", batch], sps["ddpgpp.py --propensity", batch]))
-    print(f"batch {batch}: --propensity adds {100 * statistics.median(cost):.0f} % to ddpgpp.py's step "
-          f"(median of {runs} paired rounds, {100 * cost[0]:.0f} to {100 * cost[-1]:.0f} %)")
-    for label in ("ddpg.py", "td3.py", "ddpgpp.py"):
-        step = statistics.median(1 / v for v in sps[label, batch])
-        rate = flops[label, batch] / (step - floors[label]) / 1e9
-        print(f"  {label} {1e3 * step:.2f} ms a step: {1e3 * (step - floors[label]):.2f} ms above its floor for "
-              f"{flops[label, batch] / 1e6:.0f} MFLOP, {rate:.0f} GFLOP/s, {100 * rate / peak:.0f} % of fp32 matmul")
+    for name, flags, label, b, _ in configs:  # matmul FLOPs of a seed-step: two short single-seed runs, per extra step
+        if (label, b) not in flops:
+            counts = []
+            for total in (starts + 10, starts + 30):
+                with FlopCounterMode(display=False) as counter:
+                    train(name, flags, total, out, 10)
+                counts.append(counter.get_total_flops())
+            flops[label, b] = (counts[1] - counts[0]) / 20
+
+med = {key: statistics.median(v) for key, v in sps.items()}
+print(f"\n{env}, {rounds} rounds, each run {steps}/K steps (at least 100) after {starts} random ones; torch "
+      f"{torch.__version__}, {torch.get_num_threads()} threads. Seed-steps per second (K x steps per second), median "
+      "(min-max) of the rounds:\n")
+print("| file | batch | MFLOP / seed-step | " + " | ".join(f"K={k}" for k in ks) + " | best / K=1 |")
+print("| --- | ---: | ---: | " + " | ".join("---:" for _ in ks) + " | ---: |")
+for b in batches:
+    for _, _, label in FILES:
+        cells = [f"{med[label, b, k]:.0f} ({min(sps[label, b, k]):.0f}-{max(sps[label, b, k]):.0f})" for k in ks]
+        best = max(ks, key=lambda k: med[label, b, k])
+        print(f"| {label} | {b} | {flops[label, b] / 1e6:.0f} | " + " | ".join(cells)
+              + f" | {med[label, b, best] / med[label, b, ks[0]]:.2f} (K={best}) |")
+print()
+for b in batches:  # the classifier's cost: the ratio within each round, so that drift cancels
+    costs = []
+    for k in ks:
+        paired = sorted(a / p - 1 for a, p in zip(sps["ddpgpp.py", b, k], sps["ddpgpp.py --propensity", b, k]))
+        costs.append(f"K={k} {100 * statistics.median(paired):.0f} %")
+    print(f"batch {b}: --propensity adds to ddpgpp.py's step: " + ", ".join(costs) + " (median of the paired rounds)")
+# The per-seed random streams: a step's draws with one generator per seed (minibatch indices, exploration
+# noise, target noise) timed alone, against one generator drawing the same numbers for the whole stack
+td3, line = load("td3"), []
+for k in ks:
+    rngs, shared = [torch.Generator().manual_seed(s) for s in range(k)], torch.Generator().manual_seed(0)
+
+    def per_seed():
+        torch.stack([torch.randint(1000, (100,), generator=g) for g in rngs])
+        td3.randn(rngs, 3)
+        td3.randn(rngs, 100, 3)
+
+    def one_stream():
+        torch.randint(1000, (k, 100), generator=shared)
+        torch.randn(k, 3, generator=shared)
+        torch.randn(k, 100, 3, generator=shared)
+
+    times = []
+    for f in (per_seed, one_stream):
+        for _ in range(50):
+            f()
+        t = time.perf_counter()
+        for _ in range(500):
+            f()
+        times.append((time.perf_counter() - t) / 500)
+    step = k / med["td3.py", batches[0], k]
+    line.append(f"K={k} {1e6 * times[0]:.0f} us ({1e6 * (times[0] - times[1]):+.0f} us against one stream, "
+                f"{100 * times[0] / step:.1f} % of td3.py's step)")
+print("per-seed random streams, a step's draws (indices, exploration and target noise, batch 100): " + "; ".join(line))
+on, off = statistics.median(denormal[True]), statistics.median(denormal[False])
+print(f"torch.set_flush_denormal(True): td3.py batch 100, one seed, steps {starts + steps}-{starts + 2 * steps}: {on:.0f} SPS against {off:.0f} "
+      f"without ({on / off:.2f}x; by round: {', '.join(f'{a / b:.2f}' for a, b in zip(denormal[True], denormal[False]))})")
+if cleanrl:
+    c, best = statistics.median(clean), max(ks, key=lambda k: med["td3.py", "100", k])
+    print(f"CleanRL td3_continuous_action.py ({cleanrl}), batch 100, one seed: {c:.0f} SPS ({min(clean):.0f}-{max(clean):.0f}); "
+          f"td3.py {med['td3.py', '100', ks[0]] / c:.2f}x at K={ks[0]}, {med['td3.py', '100', best] / c:.2f}x at K={best} (seed-steps)")
 EOF
 }
 

@@ -1,5 +1,6 @@
 """DDPG++'s propensity_weights (Algorithm 1, step 4): a logistic classifier between the buffer's and
-the actor's actions, and beta~ = min-max normalised P(actor | u) / P(buffer | u) at the buffer's."""
+the actor's actions, and beta~ = min-max normalised P(actor | u) / P(buffer | u) at the buffer's.
+One seed's actions here (a stack of one, `fit`); tests/test_seeds.py fits several at once."""
 import math
 
 import pytest
@@ -7,6 +8,11 @@ import torch
 from torch.overrides import TorchFunctionMode
 
 DIM, N = 3, 256
+
+
+def fit(ddpgpp, buffer, policy, **kwargs):
+    """propensity_weights of one seed's (batch, dim) actions, as a stack of one: beta~ (batch,), accuracy, mean beta."""
+    return tuple(out[0] for out in ddpgpp.propensity_weights(buffer[None], policy[None], **kwargs))
 # Tensor methods and functions that read device values back to the host
 HOST_SYNCS = {"item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__", "__index__", "nonzero",
               "argwhere", "masked_select", "unique", "unique_consecutive", "equal", "allclose"}
@@ -35,7 +41,7 @@ def shifted():
 def test_accuracy_is_near_the_bayes_accuracy(ddpgpp, shifted):
     """On N(0, I) against N(m, I) the classifier's accuracy is within 0.05 of Phi(|m| / 2)."""
     buffer, policy, m = shifted
-    _, accuracy, _ = ddpgpp.propensity_weights(buffer, policy)
+    _, accuracy, _ = fit(ddpgpp, buffer, policy)
     assert abs(float(accuracy) - bayes_accuracy(float(m.norm()))) <= 0.05
 
 
@@ -43,7 +49,7 @@ def test_weights_rank_the_buffer_actions_like_the_true_density_ratio(ddpgpp, shi
     """beta~ orders the buffer's actions like N(m, I) / N(0, I) = exp(m.u - |m|^2 / 2) (rho >= 0.95):
     highest where the actor's actions are likeliest."""
     buffer, policy, m = shifted
-    beta, _, _ = ddpgpp.propensity_weights(buffer, policy)
+    beta, _, _ = fit(ddpgpp, buffer, policy)
     true_ratio = torch.exp(buffer @ m - m.dot(m) / 2)
     assert rank_correlation(beta, true_ratio) >= 0.95
 
@@ -51,14 +57,14 @@ def test_weights_rank_the_buffer_actions_like_the_true_density_ratio(ddpgpp, shi
 def test_mean_beta_estimates_the_unit_mean_of_the_density_ratio(ddpgpp, shifted):
     """The mean raw beta over the buffer's actions estimates E_buffer[p_actor / p_buffer] = 1."""
     buffer, policy, _ = shifted
-    _, _, beta_mean = ddpgpp.propensity_weights(buffer, policy)
+    _, _, beta_mean = fit(ddpgpp, buffer, policy)
     assert abs(float(beta_mean) - 1) <= 0.15
 
 
 def test_identical_sets_give_chance_accuracy_and_unit_weights(ddpgpp, shifted):
     """The same actions on both sides: nothing to tell apart, accuracy 0.5, every beta~ (and beta) 1."""
     buffer, _, _ = shifted
-    beta, accuracy, beta_mean = ddpgpp.propensity_weights(buffer, buffer.clone())
+    beta, accuracy, beta_mean = fit(ddpgpp, buffer, buffer.clone())
     assert abs(float(accuracy) - 0.5) <= 0.05
     assert torch.allclose(beta, torch.ones(N)) and abs(float(beta_mean) - 1) < 1e-3
 
@@ -68,10 +74,10 @@ def test_weights_are_min_max_normalised_into_0_1_and_carry_no_gradient(ddpgpp, s
     the actor's actions even when they require it (beta~ weights the actor loss as a constant)."""
     buffer, policy, _ = shifted
     policy = policy.clone().requires_grad_()
-    outputs = ddpgpp.propensity_weights(buffer, policy)
+    outputs = ddpgpp.propensity_weights(buffer[None], policy[None])
     for output in outputs:
         assert not output.requires_grad and output.grad_fn is None
-    beta = outputs[0]
+    beta = outputs[0][0]
     assert beta.shape == (N,) and float(beta.min()) == 0 and float(beta.max()) == 1
 
 
@@ -95,7 +101,7 @@ def test_degenerate_actions_give_finite_weights(ddpgpp, case):
     """Constant, duplicated and perfectly separable actions: finite accuracy, beta~ in [0, 1] and a
     finite positive mean beta, and separable sets are told apart."""
     buffer, policy = edge_cases()[case]
-    beta, accuracy, beta_mean = ddpgpp.propensity_weights(buffer, policy)
+    beta, accuracy, beta_mean = fit(ddpgpp, buffer, policy)
     assert torch.isfinite(beta).all() and ((beta >= 0) & (beta <= 1)).all()
     assert 0 <= float(accuracy) <= 1 and math.isfinite(float(beta_mean)) and float(beta_mean) > 0
     if case in ("separable", "at-the-bounds", "far-apart", "constant-different"):
@@ -116,7 +122,7 @@ class OpRecorder(TorchFunctionMode):
 
 def recorded_ops(ddpgpp, buffer, policy, steps):
     with OpRecorder() as recorder:
-        ddpgpp.propensity_weights(buffer, policy, steps=steps)
+        ddpgpp.propensity_weights(buffer[None], policy[None], steps=steps)
     return recorder.names
 
 
@@ -134,6 +140,6 @@ def test_fit_is_a_fixed_number_of_newton_steps_without_host_syncs(ddpgpp, shifte
 
 def test_fit_runs_on_the_meta_device(ddpgpp):
     """Meta tensors hold no values: a host sync or a data-dependent branch would raise here."""
-    beta, accuracy, beta_mean = ddpgpp.propensity_weights(torch.empty(N, DIM, device="meta"),
-                                                          torch.empty(N, DIM, device="meta"))
-    assert beta.shape == (N,) and accuracy.shape == () and beta_mean.shape == ()
+    beta, accuracy, beta_mean = ddpgpp.propensity_weights(torch.empty(3, N, DIM, device="meta"),
+                                                          torch.empty(3, N, DIM, device="meta"))
+    assert beta.shape == (3, N) and accuracy.shape == (3,) and beta_mean.shape == (3,)

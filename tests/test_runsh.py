@@ -296,18 +296,19 @@ def test_bash_syntax_and_shellcheck():
 
 
 def test_bench_prints_every_configuration_and_the_breakdown():
-    """A functional check of `run.sh bench` at a tiny budget on Pendulum (its numbers mean nothing here)."""
-    result = subprocess.run(["bash", str(RUN_SH), "bench", "--env", "Pendulum-v1", "--runs", "2", "--steps", "40",
-                             "--learning-starts", "20"], capture_output=True, text=True, timeout=240)
+    """A functional check of `run.sh bench` at a tiny budget on Pendulum (its numbers mean nothing here):
+    a row per file and batch with a cell per K, and the propensity, random-stream and denormal lines."""
+    result = subprocess.run(["bash", str(RUN_SH), "bench", "--env", "Pendulum-v1", "--rounds", "1", "--steps", "100",
+                             "--learning-starts", "20", "--ks", "1 2", "--batches", "100 256"], capture_output=True,
+                            text=True, timeout=400, env={**os.environ, "PYTHON": sys.executable})
     assert result.returncode == 0, result.stderr[-2000:]
     rows = [line.split("|")[1:-1] for line in result.stdout.splitlines() if line.startswith("| ") and ".py" in line]
     labels = [(cells[0].strip(), cells[1].strip()) for cells in rows]
-    expected = [(f"{name}.py{flag}", batch) for batch in ("100", "256") for name, flag in
-                (("ddpg", ""), ("td3", ""), ("ddpgpp", ""), ("ddpgpp", " --propensity"))]
-    assert labels == expected + [(f"{name}.py --hidden-size 8 (floor)", "1") for name in ("ddpg", "td3", "ddpgpp")]
-    for cells in rows[:8]:
-        assert float(cells[2]) > 0 and float(cells[4]) > 0  # SPS and MFLOP per step
-    assert "fp32 256x256x256 matmul" in result.stdout and "each file's floor" in result.stdout
+    assert labels == [(f"{name}.py{flag}", batch) for batch in ("100", "256") for name, flag in
+                      (("ddpg", ""), ("td3", ""), ("ddpgpp", ""), ("ddpgpp", " --propensity"))]
+    for cells in rows:
+        assert float(cells[2]) > 0 and all(float(c.split()[0]) > 0 for c in cells[3:5]) and "(K=" in cells[5]
     for batch in ("100", "256"):
-        assert f"batch {batch}: --propensity adds" in result.stdout
-    assert result.stdout.count("above its floor") == 6
+        assert f"batch {batch}: --propensity adds to ddpgpp.py's step: K=1" in result.stdout
+    assert "per-seed random streams" in result.stdout and "K=2" in result.stdout.split("per-seed random streams")[1]
+    assert "torch.set_flush_denormal(True): td3.py" in result.stdout

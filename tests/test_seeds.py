@@ -104,9 +104,9 @@ def test_propensity_fit_of_a_stack_is_each_seeds_own_fit(ddpgpp):
     buffer, policy = torch.randn(3, 128, ACT, generator=g), torch.randn(3, 128, ACT, generator=g) + torch.tensor([0.0, 1.0, 3.0])[:, None, None]
     stacked = ddpgpp.propensity_weights(buffer, policy)
     for k in range(3):
-        alone = ddpgpp.propensity_weights(buffer[k], policy[k])
+        alone = ddpgpp.propensity_weights(buffer[k:k + 1], policy[k:k + 1])
         for s, a in zip(stacked, alone):
-            assert torch.allclose(s[k], a, rtol=1e-5, atol=1e-6)
+            assert torch.allclose(s[k], a[0], rtol=1e-5, atol=1e-6)
     assert [float(b.min()) for b in stacked[0]] == [0.0] * 3 and [float(b.max()) for b in stacked[0]] == [1.0] * 3
 
 
