@@ -210,8 +210,9 @@ def tables(runs, envs, budget=None):
     done = {key: [r for r in here if r["finished"]] for key, here in cells.items()}
     at = f", {budget} steps" if budget else ""
 
-    footnote = (f"† the first {budget} steps of the longer runs (same flags and code, so the same computation as "
-                f"a run of {budget} steps): their rows of metrics.csv up to step {budget}." if budget else None)
+    footnote = (f"† the first {budget} steps of the longer runs: their rows of metrics.csv up to step {budget} (same "
+                f"flags and code as a run of {budget} steps, and the same computation where no resume fell mid-episode "
+                "before it; one that did starts a new episode there)." if budget else None)
 
     def cell(value, scale=1.0):
         """A cell: the summary of value(run) over the finished runs, a dagger if a longer run is cut."""

@@ -175,7 +175,7 @@ build_grid() {
         for method in "${methods[@]}"; do
           algo=${method%%:*} flags=${method#"$algo"} flags=${flags#:}
           IFS=, read -ra method_flags <<<"$flags"
-          name=${EXPERIMENT}__${env}__${algo}${flags:+__${flags//--/}}__s{seed}
+          name=${EXPERIMENT}__${env}__${algo}${flags:+__${flags//--/}}'__s{seed}'
           name=${name//=/-} name=${name//,/__}
           cmd=("$PY" "$KIT/$algo.py" --env "$env" --total-timesteps "$total"
             --learning-starts $((tenth < paper_learning_starts ? tenth : paper_learning_starts))
@@ -217,7 +217,7 @@ run_state() {
 launch_pack() {
   local total=$1 template=$2 first=$3 count=$4 i j dir stopping="" child rc=0
   shift 4
-  local -a states=() resumes=() steps=() logs=() group
+  local -a states=() resumes=() at=() logs=() group
   for ((i = 0; i < count; i++)); do
     dir=${template//\{seed\}/$((first + i))}
     states[i]=$(run_state "$dir" "$total")
@@ -229,10 +229,10 @@ launch_pack() {
     esac
   done
   if ((${#resumes[@]} > 1)); then  # seeds resume together only from checkpoints at one step
-    for i in "${resumes[@]}"; do steps+=("${template//\{seed\}/$((first + i))}/model.pt"); done
-    read -ra steps < <("$1" -c 'import sys, torch
-print(*(torch.load(p, map_location="cpu", weights_only=False)["step"] for p in sys.argv[1:]))' "${steps[@]}" 2>/dev/null) || true
-    for i in "${!resumes[@]}"; do states[resumes[i]]=resume@${steps[i]:-$i}; done
+    for i in "${resumes[@]}"; do at+=("${template//\{seed\}/$((first + i))}/model.pt"); done
+    read -ra at < <("$1" -c 'import sys, torch
+print(*(torch.load(p, map_location="cpu", weights_only=False)["step"] for p in sys.argv[1:]))' "${at[@]}" 2>/dev/null) || true
+    for i in "${!resumes[@]}"; do states[resumes[i]]=resume@${at[i]:-$i}; done
   fi
   trap 'stopping=1; [[ -n ${child:-} ]] && kill -TERM "$child" 2>/dev/null' TERM
   for ((i = 0; i < count && ! ${#stopping}; i = j)); do
@@ -280,7 +280,6 @@ run_local() {
   local again="stopped: the runs checkpointed; run the same command again to go on"
   trap 'wait; echo "$again"; exit 130' INT                                 # the runs got Ctrl-C too
   trap 'kill -TERM "${pids[@]}" 2>/dev/null; wait; echo "$again"; exit 143' TERM
-  declare -A todo_of=()
   for i in "${!TEMPLATES[@]}"; do
     seeds=$((seeds + COUNTS[i]))
     todo=$(unfinished "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}")
@@ -348,9 +347,10 @@ bench() {
   done
   cd "$KIT"
   "$PY" - "$env" "$rounds" "$steps" "$starts" "$ks" "$batches" "$cleanrl" "$@" <<'EOF'
-import csv, importlib.util, io, contextlib, os, statistics, subprocess, sys, tempfile, time
+import csv, importlib.util, io, contextlib, os, statistics, subprocess, sys, tempfile, time, warnings
 from pathlib import Path
 import torch
+warnings.simplefilter("ignore")  # gymnasium's "v4 is out of date", once per env made
 from torch.utils.flop_counter import FlopCounterMode
 
 env, rounds, steps, starts = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
@@ -379,24 +379,25 @@ def train(name, flags, total, out, log_every):
 
 def seed_sps(name, flags, k, out):
     """Seed-steps per second after learning starts: K times the median step rate of the rows past the burn-in
-    (the first of them left out), in a run of steps/K steps (at least 100)."""
+    in a run of steps/K steps (at least 100), the first row and the last (which holds the final evaluation)
+    left out."""
     n = max(100, steps // k)
-    rows = [r for r in train(name, flags + ["--num-seeds", str(k)], starts + n, out, max(n // 4, 1)) if int(r["step"]) > starts]
-    return k * statistics.median(float(r["sps"]) for r in rows[1:] or rows)
+    rows = [r for r in train(name, flags + ["--num-seeds", str(k)], starts + n, out, max(n // 6, 1)) if int(r["step"]) > starts]
+    return k * statistics.median(float(r["sps"]) for r in rows[1:-1] or rows)
 
 
 def cleanrl_sps(batch):
     """CleanRL's td3_continuous_action.py in its own venv, same env, batch, learning starts and threads: the
     training rate from the wall times of two runs that differ only in their length."""
     times = []
-    for n in (300, 300 + steps):
+    for n in (300, 300 + 2 * steps):
         with tempfile.TemporaryDirectory() as cwd:
             t = time.perf_counter()
             subprocess.run([f"{cleanrl}/.venv/bin/python", f"{cleanrl}/td3_continuous_action.py", "--env-id", env,
                             "--total-timesteps", str(starts + n), "--learning-starts", str(starts), "--batch-size", batch,
                             "--no-cuda"], cwd=cwd, env={**os.environ, "PYTHONPATH": cleanrl}, check=True, capture_output=True)
             times.append(time.perf_counter() - t)
-    return steps / (times[1] - times[0])
+    return 2 * steps / (times[1] - times[0])
 
 
 def flush_ab(on, out):
@@ -408,16 +409,17 @@ def flush_ab(on, out):
         rows = train("td3", ["--batch-size", "100"], starts + 2 * steps, out, max(steps // 4, 1))
     finally:
         torch.set_flush_denormal = real
-    return statistics.median(float(r["sps"]) for r in rows if int(r["step"]) > starts + steps)
+    return statistics.median(float(r["sps"]) for r in rows[:-1] if int(r["step"]) > starts + steps)
 
 
 FILES = [("ddpg", [], "ddpg.py"), ("td3", [], "td3.py"), ("ddpgpp", [], "ddpgpp.py"), ("ddpgpp", ["--propensity"], "ddpgpp.py --propensity")]
 configs = [(name, flags + ["--batch-size", b], label, b, k) for b in batches for name, flags, label in FILES for k in ks]
 sps, denormal, clean = {(label, b, k): [] for _, _, label, b, k in configs}, {True: [], False: []}, []
 with tempfile.TemporaryDirectory() as out:
-    for _ in range(rounds):  # round-robin, so that the machine's drift reaches every configuration alike
+    for i in range(rounds):  # round-robin, so that the machine's drift reaches every configuration alike
         for name, flags, label, b, k in configs:
             sps[label, b, k].append(seed_sps(name, flags, k, out))
+            print(f"round {i + 1}/{rounds}: {label} batch {b} K={k}: {sps[label, b, k][-1]:.0f} seed-steps/s", file=sys.stderr)
         for on in (True, False):
             denormal[on].append(flush_ab(on, out))
         if cleanrl:
