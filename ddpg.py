@@ -220,12 +220,10 @@ class Critic(nn.Module):
         self.weights, self.biases = stacked_layers([obs_dim + act_dim, hidden, hidden, 1], rngs, n)
 
     def forward(self, obs, action, first=None):
-        """Q_1..Q_n(x, u); first=k evaluates only Q_1..Q_k."""
-        weights, biases = ([p[:, :first].flatten(0, 1) for p in params] for params in (self.weights, self.biases))
-        seeds, n = self.weights[0].shape[:2]
-        n = n if first is None else first
-        h = torch.cat([obs, action], -1)
-        h = h[:, None].expand(-1, n, -1, -1).reshape(seeds * n, *h.shape[1:])
+        """Q_1..Q_n(x, u), each seed's [x, u] through each of its critics; first=k evaluates only Q_1..Q_k."""
+        seeds, n = self.weights[0].shape[0], first or self.weights[0].shape[1]
+        h = torch.cat([obs, action], -1)[:, None].expand(-1, n, -1, -1).flatten(0, 1)
+        weights, biases = ([p[:, :n].flatten(0, 1) for p in params] for params in (self.weights, self.biases))
         return mlp(weights, biases, h).view(seeds, n, -1)
 
 
@@ -716,7 +714,8 @@ class Runs:
             writer.close()
         for run in self.wandb:
             run.finish()
-        resume = Path(self.args.resume) if self.args.resume else run_dirs(self.args, ["{seed}"] * len(self.seeds))[0] / "model.pt"
+        resume = (self.dirs[0] / "model.pt" if len(self.seeds) == 1 else Path(self.args.resume) if self.args.resume
+                  else run_dirs(self.args, ["{seed}"] * len(self.seeds))[0] / "model.pt")  # the path with {seed}
         if stopped_by:
             raise SystemExit(f"stopped by {stopped_by} at step {step}; logs in {', '.join(map(str, self.dirs))}"
                              + (f"; continue with --resume {resume}" if self.args.save_model else ""))
