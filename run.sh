@@ -56,9 +56,9 @@ Options:
   --jobs N           processes at once on this machine (default 1), each with --threads nproc/N (>= 1);
                      with --slurm, at most N array tasks at once (default: no limit)
   --seeds-per-process K
-                     train K seeds of a grid cell in one process (--num-seeds K; default 4): seeds
-                     1-4, 5-8, ... of each env and method share a process, locally and as one SLURM
-                     array task each
+                     train K seeds of a grid cell in one process (--num-seeds K; default 5, the paper's
+                     10 seeds in two processes): seeds 1-5, 6-10, ... of each env and method share a
+                     process, locally and as one SLURM array task each
   --output-dir DIR   folder of the run folders (default runs)
   --dry-run          print the commands (with --slurm: the sbatch script) and run nothing
   --slurm            submit the grid as one SLURM job array, one run per task, instead of running
@@ -116,7 +116,7 @@ paper_settings() {
 }
 
 # Options
-EXPERIMENT="" SEEDS="" STEPS="" ENV_ID="" ENV_VERSION=4 JOBS=1 JOBS_SET="" PACK=4 OUT=runs DRY_RUN="" SLURM=""
+EXPERIMENT="" SEEDS="" STEPS="" ENV_ID="" ENV_VERSION=4 JOBS=1 JOBS_SET="" PACK=5 OUT=runs DRY_RUN="" SLURM=""
 PARTITION="" TIME="" MEM="" ACCOUNT="" CPUS=1 EXTRA=()
 parse_options() {
   while (($#)); do
