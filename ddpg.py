@@ -758,12 +758,13 @@ def put_optimizer_slice(opt, saved, k):
 
 
 def save_chunk(folder, buffer, k, chunks, saved_rows):
-    """The transitions [saved_rows, added) of seed k still in the ring, as a new chunk file buffer/first-last.npy
-    (written, flushed and synced before the checkpoint names it); returns the chunks the checkpoint names."""
+    """The transitions [saved_rows, added) of seed k still in the ring, as a new chunk file
+    buffer/first-last-of-capacity.npy (written, flushed and synced before the checkpoint names it; the capacity
+    in the name, as a resume under another one numbers the rows anew); returns the chunks the checkpoint names."""
     first, last = max(saved_rows, buffer.added - buffer.capacity), buffer.added
     chunks = [c for c in chunks if c[1] > last - buffer.capacity]  # the chunks still (partly) in the ring
     if last > first:
-        name = f"{first:012d}-{last:012d}.npy"
+        name = f"{first:012d}-{last:012d}-of-{buffer.capacity}.npy"
         (folder / "buffer").mkdir(exist_ok=True)
         rows = buffer.data[k, torch.arange(first, last) % buffer.capacity].cpu().numpy()
         tmp = folder / "buffer" / (name + ".tmp")

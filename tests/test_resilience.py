@@ -66,8 +66,9 @@ def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path):
     run(algo, tmp_path, "split", "--total-timesteps", 1400, "--stop-after-step", 1000, "--checkpoint-every", 400)
     first = torch.load(tmp_path / "split" / "model.pt", weights_only=False)
     assert first["step"] == 1000 and first["episode_boundary"] and first["buffer"]["added"] == 1000
-    assert chunk_rows(tmp_path / "split") == {"000000000000-000000000400.npy": 400, "000000000400-000000000800.npy": 400,
-                                              "000000000800-000000001000.npy": 200}
+    assert chunk_rows(tmp_path / "split") == {"000000000000-000000000400-of-1000000.npy": 400,
+                                              "000000000400-000000000800-of-1000000.npy": 400,
+                                              "000000000800-000000001000-of-1000000.npy": 200}
     assert [name for *_, name in first["buffer"]["chunks"]] == list(chunk_rows(tmp_path / "split"))
     assert len(rows(tmp_path / "split" / "metrics.csv")) == 5  # rows at 200, 400, ..., 1000
     train(algo, "--total-timesteps", 1400, "--resume", str(tmp_path / "split" / "model.pt"), "--checkpoint-every", 400)
@@ -92,7 +93,7 @@ def test_resume_restores_exactly_what_was_saved(ddpgpp, tmp_path):
     assert saved["step"] == again["step"] == 700 and saved["updates"] == again["updates"] == 400
     for key in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt", "rng", "buffer"):
         assert same_state(saved[key], again[key]), key
-    assert chunk_rows(tmp_path / "r") == chunks == {"000000000000-000000000700.npy": 700}  # nothing new to write
+    assert chunk_rows(tmp_path / "r") == chunks == {"000000000000-000000000700-of-1000000.npy": 700}  # nothing new to write
     buffer = loaded[0]
     assert buffer.added == buffer.size == 700
     assert torch.equal(buffer.data[0, :700], torch.from_numpy(np.load(tmp_path / "r" / "buffer" / next(iter(chunks)))))
@@ -335,3 +336,23 @@ def test_soft_update_records_no_autograd_history(algo):
     for _ in range(3):
         algo.soft_update(target, online, 0.5)
     assert all(p.grad_fn is None and not p.requires_grad for p in target.parameters())
+
+
+def test_resume_under_another_buffer_size_keeps_the_newest_rows(td3, tmp_path, monkeypatch):
+    """A run whose ring (600 rows) has wrapped, resumed with --buffer-size 300: the buffer holds the newest
+    300 of the saved rows, oldest first; its next checkpoint writes them anew under the new capacity's
+    chunk names and only then deletes the old chunks."""
+    run(td3, tmp_path, "r", "--total-timesteps", 1400, "--stop-after-step", 1000, "--buffer-size", 600)
+    old = {name: np.load(tmp_path / "r" / "buffer" / name) for name in chunk_rows(tmp_path / "r")}
+    assert set(old) == {"000000000400-000000001000-of-600.npy"}
+    newest = next(iter(old.values()))[-300:]
+    loaded, real = [], td3.load_buffer
+    monkeypatch.setattr(td3, "load_buffer", lambda folders, buffer, saved: (real(folders, buffer, saved), loaded.append(buffer.data[0].clone()))[0])
+    train(td3, "--total-timesteps", 1400, "--resume", str(tmp_path / "r" / "model.pt"), "--buffer-size", 300,
+          "--stop-after-step", 1200)
+    assert torch.equal(loaded[0], torch.from_numpy(newest))
+    ckpt = torch.load(tmp_path / "r" / "model.pt", weights_only=False)
+    assert ckpt["buffer"]["added"] == 500 and [c[:2] for c in ckpt["buffer"]["chunks"]] == [[200, 500]]
+    assert chunk_rows(tmp_path / "r") == {"000000000200-000000000500-of-300.npy": 300}
+    train(td3, "--total-timesteps", 1400, "--resume", str(tmp_path / "r" / "model.pt"), "--buffer-size", 300)
+    assert int(rows(tmp_path / "r" / "metrics.csv")[-1]["step"]) == 1400
