@@ -6,7 +6,7 @@ Reads DIR/*/config.json and metrics.csv, groups the runs by experiment (--exp-na
 (from the run name <experiment>__<env>__<method...>__s<seed>, else the algorithm), and writes for
 each experiment results/<experiment>.md (final deterministic eval return and mean training return
 over the last 10 % of steps, mean +- population std over seeds and each seed's value, next to the
-paper's numbers) and results/<experiment>.png (eval-return curves, mean +- std over seeds;
+paper's numbers; the training wall time) and results/<experiment>.png (eval-return curves, mean +- std over seeds;
 propensity accuracy and mean beta where there are propensity runs; success rate where the env
 reports one). Partial sweeps work: the tables hold the finished runs and say which runs are
 unfinished or missing.
@@ -142,6 +142,17 @@ def late_train_return(run):
     return float(np.sum(m["train_return"][late] * weights) / np.sum(weights)) if weights.sum() else math.nan
 
 
+def wall_minutes(run):
+    """Training wall time in minutes: the time column (seconds since the run's process started; a
+    resume starts a new process and its clock at 0) summed over the processes, each up to its last row."""
+    times = run["metrics"].get("time", np.array([]))
+    times = times[~np.isnan(times)]
+    if not len(times):
+        return math.nan
+    ends = times[:-1][np.diff(times) < 0]  # the last row of each process that a resume followed
+    return float((ends.sum() + times[-1]) / 60)
+
+
 def summary(values, scale=1.0):
     """'mean ± std (n=k): v1, v2, ...' of the finite values (given in seed order), population std
     (ddof=0); the values as integers, or with 1 decimal where all are below 100 in size; '–' when
@@ -231,6 +242,12 @@ def tables(runs, envs, budget=None):
                    "Mean return of the training episodes (with exploration noise) that ended in the last 10 % of "
                    "steps, rows weighted by train_episodes: what CleanRL reports.",
                    envs, labels, cell(late_train_return), footnote=footnote)
+    if any(not math.isnan(wall_minutes(r)) for here in cells.values() for r in here):
+        lines += table(f"Training wall time (minutes){at}",
+                       "The time column of metrics.csv (seconds since the run's process started) summed over the "
+                       "processes of a resumed run, each to its last row (a stop loses at most one log interval): "
+                       "training, evaluation and checkpoints, under whatever else ran on the machine. Seeds packed "
+                       "in one process (--num-seeds) share it.", envs, labels, cell(wall_minutes), footnote=footnote)
     if any(not math.isnan(final(r, "eval_success")) for here in cells.values() for r in here):
         lines += table(f"Final success rate (%){at}", "Share of the final evaluation episodes that succeeded. "
                        "Paper: ADROIT door success rate.", envs, labels,

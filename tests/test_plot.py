@@ -184,6 +184,29 @@ def test_tables_per_budget(two_budgets, tmp_path):
     assert "77777" not in md and "88888" not in md
 
 
+def test_wall_time(tmp_path):
+    """The wall-time table sums the time column over the processes of a resumed run (the clock starts
+    at 0 again after each resume), cut at each budget; runs without a time column have no such table
+    (test_tables_and_notes)."""
+    runs = tmp_path / "runs"
+    clocks = {1: {500: 60, 900: 120, 950: 30, 1000: 60, 1500: 300, 1800: 60, 1900: 120, 2000: 180},  # resumed twice
+              2: {500: 100, 900: 200, 950: 250, 1000: 300, 1500: 600, 1800: 900, 1900: 1000, 2000: 1200}}
+    for seed, clock in clocks.items():
+        table = [{**row, "time": clock[row["step"]]} for row in long_rows((1, [(1, 1), (1, 1)]), (2, [(1, 1), (1, 1)]))]
+        write_run(runs, f"mid__HalfCheetah-v4__td3__s{seed}", "td3", seed, table, exp="mid", env="HalfCheetah-v4", total=2000)
+    write_run(runs, "mid__HalfCheetah-v4__ddpgpp__learning-rate-1e-3__s1", "ddpgpp", 1,
+              [{**row, "time": 6 * row["step"] / 100} for row in rows(1, [(1, 1), (1, 1)])], exp="mid", env="HalfCheetah-v4")
+    plot("--runs", runs, "--out", tmp_path / "results", "mid", block_matplotlib=True)
+    lines = (tmp_path / "results" / "mid.md").read_text().splitlines()
+    for budget in (2000, 1000):
+        assert f"## Training wall time (minutes), {budget} steps" in lines
+    cells = [line for line in lines if line.startswith("| HalfCheetah-v4 |")]
+    # seed 1: (120 + 300 + 180) s = 10 min at 2000, (120 + 60) s = 3 min at 1000; seed 2: 20 and 5 min;
+    # the 1000-step run: 60 s
+    assert "| HalfCheetah-v4 | 2000 | 15.0 ± 5.0 (n=2): 10.0, 20.0 |" in cells
+    assert "| HalfCheetah-v4 | 1000 | 4.0 ± 1.0 (n=2): 3.0, 5.0 † | 1.0 ± 0.0 (n=1): 1.0 |" in cells
+
+
 @pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None, reason="matplotlib is not installed")
 def test_png(runs, tmp_path):
     out = tmp_path / "results"
