@@ -6,9 +6,9 @@ Reads DIR/*/config.json and metrics.csv, groups the runs by experiment (--exp-na
 (from the run name <experiment>__<env>__<method...>__s<seed>, else the algorithm), and writes for
 each experiment results/<experiment>.md (final deterministic eval return and mean training return
 over the last 10 % of steps, mean +- population std over seeds and each seed's value, next to the
-paper's numbers; the training wall time) and results/<experiment>.png (eval-return curves, mean +- std over seeds;
-propensity accuracy and mean beta where there are propensity runs; success rate where the env
-reports one). Partial sweeps work: the tables hold the finished runs and say which runs are
+paper's numbers; the training wall time) and results/<experiment>.png (eval-return curves, mean +-
+std over seeds; propensity accuracy and mean beta where there are propensity runs; success rate
+where the env reports one). Partial sweeps work: the tables hold the finished runs and say which runs are
 unfinished or missing.
 Budgets: where an env has runs of several budgets (--total-timesteps), there is one table set (and
 one eval-return panel per env) per budget B, largest first: the envs with runs of B, and every

@@ -347,7 +347,12 @@ def test_resume_under_another_buffer_size_keeps_the_newest_rows(td3, tmp_path, m
     assert set(old) == {"000000000400-000000001000-of-600.npy"}
     newest = next(iter(old.values()))[-300:]
     loaded, real = [], td3.load_buffer
-    monkeypatch.setattr(td3, "load_buffer", lambda folders, buffer, saved: (real(folders, buffer, saved), loaded.append(buffer.data[0].clone()))[0])
+
+    def load_and_keep(folders, buffer, saved):  # the buffer as the resume loaded it, before training adds rows
+        result = real(folders, buffer, saved)
+        loaded.append(buffer.data[0].clone())
+        return result
+    monkeypatch.setattr(td3, "load_buffer", load_and_keep)
     train(td3, "--total-timesteps", 1400, "--resume", str(tmp_path / "r" / "model.pt"), "--buffer-size", 300,
           "--stop-after-step", 1200)
     assert torch.equal(loaded[0], torch.from_numpy(newest))
