@@ -8,8 +8,8 @@ each experiment results/<experiment>.md (final deterministic eval return and mea
 over the last 10 % of steps, mean +- population std over seeds and each seed's value, next to the
 paper's numbers; the training wall time) and results/<experiment>.png (eval-return curves, mean +-
 std over seeds; propensity accuracy and mean beta where there are propensity runs; success rate
-where the env reports one). Partial sweeps work: the tables hold the finished runs and say which runs are
-unfinished or missing.
+where the env reports one). Partial sweeps work: the tables hold the finished runs and say which
+runs are unfinished or missing.
 Budgets: where an env has runs of several budgets (--total-timesteps), there is one table set (and
 one eval-return panel per env) per budget B, largest first: the envs with runs of B, and every
 method with runs of at least B there; a longer run counts as its first B steps (its rows up to
