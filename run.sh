@@ -33,6 +33,10 @@ Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
   mid         HalfCheetah and Walker2d at 300k steps, 3 seeds, ddpg td3 ddpgpp; and on HalfCheetah at
               100k, ddpgpp with TD3's learning rate (1e-3), TD3's exploration noise (0.1), and both
               (td3 and ddpgpp at 100k: the first 100k steps of the 300k runs, the same computation)
+  hopper      the README's first command at the budget CleanRL publishes: Hopper at 1M steps, 3 seeds,
+              ddpgpp --propensity, td3, ddpgpp; and DDPG++'s ablation at 300k, one TD3 ingredient put
+              back at a time: --policy-frequency 2, --policy-noise 0.2, --no-actor-min-q (plain ddpgpp
+              and --propensity at 300k: the first 300k steps of the 1M runs)
   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
   test        the test suite: python -m pytest -n 2 -q [pytest args]
   bench       speed: seed-steps per second after learning starts of each file (and ddpgpp.py
@@ -45,7 +49,7 @@ Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
 The paper's per-env settings (Appendix A): learning starts 10000 for HalfCheetah and Ant, else
 1000; learning rate 1e-4 for Humanoid (else each file's default); 3M steps for Hopper, 10M for the
 rest. Every run gets learning starts min(paper, steps/10), --eval-every min(5000, steps/10),
---log-every min(1000, eval every), --checkpoint-every min(50000, steps/10).
+--log-every min(1000, eval every), --checkpoint-every min(10000, steps/10).
 
 Options:
   --seeds N          seeds 1..N (default: the experiment's)
@@ -105,6 +109,8 @@ quick       3   100000   Hopper HalfCheetah | ddpg td3 ddpgpp
 quick       3   100000   Hopper | ddpgpp:--propensity
 mid         3   300000   HalfCheetah Walker2d | ddpg td3 ddpgpp
 mid         3   100000   HalfCheetah | ddpgpp:--learning-rate=1e-3 ddpgpp:--exploration-noise=0.1 ddpgpp:--learning-rate=1e-3,--exploration-noise=0.1
+hopper      3   1000000  Hopper | ddpgpp:--propensity td3 ddpgpp
+hopper      3   300000   Hopper | ddpgpp:--policy-frequency=2 ddpgpp:--policy-noise=0.2 ddpgpp:--no-actor-min-q
 smoke       2   2000     Pendulum-v1 | ddpgpp
 "
 
@@ -180,7 +186,7 @@ build_grid() {
           cmd=("$PY" "$KIT/$algo.py" --env "$env" --total-timesteps "$total"
             --learning-starts $((tenth < paper_learning_starts ? tenth : paper_learning_starts))
             --eval-every "$eval_every" --log-every $((eval_every < 1000 ? eval_every : 1000))
-            --checkpoint-every $((tenth < 50000 ? tenth : 50000)) --threads "$threads"
+            --checkpoint-every $((tenth < 10000 ? tenth : 10000)) --threads "$threads"
             --exp-name "$EXPERIMENT" --output-dir "$OUT"
             ${paper_learning_rate:+--learning-rate "$paper_learning_rate"} "${method_flags[@]}" "${EXTRA[@]}")
           printf -v quoted '%q ' "${cmd[@]}"

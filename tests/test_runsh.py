@@ -67,13 +67,14 @@ def write_run(folder, steps, total, eval_last=True, checkpoint=False):
 
 @pytest.mark.parametrize("experiment, seeds, count", [
     ("table1", None, 6 * 3 * 10), ("table1", 2, 6 * 3 * 2), ("delay", 1, 2 * 4), ("propensity", 3, 3 * 3),
-    ("adroit", 1, 2), ("ablation", 2, 5 * 2), ("quick", None, (2 * 3 + 1) * 3), ("smoke", None, 2)])
+    ("adroit", 1, 2), ("ablation", 2, 5 * 2), ("quick", None, (2 * 3 + 1) * 3), ("mid", None, (2 * 3 + 3) * 3),
+    ("hopper", None, (3 + 3) * 3), ("smoke", None, 2)])
 def test_grid_sizes(experiment, seeds, count, tmp_path):
     args = [experiment, "--output-dir", tmp_path] + (["--seeds", seeds] if seeds else [])
     runs = commands(*args)
     assert len(runs) == count
     assert len({r["run-name"] for r in runs}) == count
-    assert {int(r["seed"]) for r in runs} == set(range(1, (seeds or {"quick": 3, "smoke": 2}.get(experiment, 10)) + 1))
+    assert {int(r["seed"]) for r in runs} == set(range(1, (seeds or {"quick": 3, "mid": 3, "hopper": 3, "smoke": 2}.get(experiment, 10)) + 1))
 
 
 def test_table1_paper_settings(tmp_path):
@@ -85,7 +86,7 @@ def test_table1_paper_settings(tmp_path):
         assert r["learning-starts"] == ("10000" if base in ("HalfCheetah", "Ant") else "1000")
         assert r.get("learning-rate") == ("1e-4" if base == "Humanoid" else None)
         assert r["total-timesteps"] == ("3000000" if base == "Hopper" else "10000000")
-        assert (r["eval-every"], r["log-every"], r["checkpoint-every"]) == ("5000", "1000", "50000")
+        assert (r["eval-every"], r["log-every"], r["checkpoint-every"]) == ("5000", "1000", "10000")
         assert r["exp-name"] == "table1" and r["output-dir"] == str(tmp_path)
         assert r["run-name"] == f"table1__{r['env']}__{r['file'][:-3]}__s1"
 
@@ -108,7 +109,7 @@ def test_steps_scaling(steps, starts):
         assert r["learning-starts"] == starts[r["env"]]
         assert r["eval-every"] == str(min(5000, tenth))
         assert r["log-every"] == str(min(1000, tenth))
-        assert r["checkpoint-every"] == str(min(50000, tenth))
+        assert r["checkpoint-every"] == str(min(10000, tenth))
 
 
 def test_run_names_and_flags():
