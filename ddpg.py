@@ -10,17 +10,23 @@ Every network has a leading seed axis: --num-seeds K trains K independent seeds 
 batched matmul per layer for all of them; no gradient, Adam state or statistic mixes between seeds.
 """
 import argparse
+import contextlib
 import copy
 import dataclasses
 import hashlib
+import importlib.metadata
 import importlib.util
+import io
+import itertools
 import json
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +68,8 @@ class Args:
     log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
     device: str = flag("auto", "auto, cpu, cuda or cuda:N")
     threads: int = flag(0, "torch CPU threads (0: torch's default)", "[0, 1024]")
+    check_resources: bool = flag(True, "refuse a run whose peak memory or disk need is over 0.9 of what is free, "
+                                       "and hold its buffer's memory from the start")
     torch_deterministic: bool = flag(False, "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
     output_dir: str = flag("runs", "folder that holds the run folders")
     run_name: str = flag("", "name of each run folder, {seed} filled in (default: env__algo__{seed}__time)")
@@ -73,7 +81,7 @@ class Args:
     stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)", "[0, --total-timesteps]")
     checkpoint: str = flag("", "model.pt to load for --eval-only")
     eval_only: bool = flag(False, "evaluate --checkpoint and exit")
-    capture_video: bool = flag(False, "write an mp4 of one deterministic episode at the end (needs moviepy and a renderer)")
+    capture_video: bool = flag(False, "write a GIF of one deterministic episode at the end (needs MUJOCO_GL=egl or osmesa)")
     tensorboard: bool = flag(False, "also log to tensorboard (needs tensorboard)")
     track: bool = flag(False, "also log to Weights & Biases (needs wandb)")
     wandb_project: str = flag("ddpgpp-kit", "Weights & Biases project for --track")
@@ -96,7 +104,9 @@ def parse_args(argv=None):
         else:
             domain = f" (in {f.metadata['domain']})" if f.metadata["domain"] else ""
             parser.add_argument(*names, type=f.type, default=f.default, help=f.metadata["help"] + domain)
-    return Args(**vars(parser.parse_args(argv)))
+    args = Args(**vars(parser.parse_args(argv)))
+    args.seed_given = parser.parse_args(argv, argparse.Namespace(seed=None)).seed is not None  # (for --eval-only)
+    return args
 
 
 def fail(message):
@@ -139,7 +149,7 @@ def check_args(args):
             fail(message)
     check_paths(args, list(range(args.seed, args.seed + args.num_seeds)))
     for wanted, name, package in ((a.tensorboard, "--tensorboard", "tensorboard"), (a.track, "--track", "wandb"),
-                                  (a.capture_video, "--capture-video", "moviepy")):
+                                  (a.capture_video, "--capture-video", "imageio")):
         if wanted and importlib.util.find_spec(package) is None:
             fail(f"{name} needs the {package} package: pip install {package}")
 
@@ -272,9 +282,10 @@ class ReplayBuffer:
     """The last `capacity` transitions (x, u, r, d, x') of each seed, one row each; d marks termination
     only. The seeds add in lockstep: transition t of every seed sits in row t % capacity."""
 
-    def __init__(self, seeds, capacity, obs_dim, act_dim, device):
+    def __init__(self, seeds, capacity, obs_dim, act_dim, device, hold=False):
         self.capacity, self.obs_dim, self.act_dim = capacity, obs_dim, act_dim
-        self.data = torch.empty((seeds, capacity, 2 * obs_dim + act_dim + 2), dtype=torch.float32, device=device)
+        shape = (seeds, capacity, 2 * obs_dim + act_dim + 2)  # hold: write every page now, not as it fills
+        self.data = (torch.zeros if hold else torch.empty)(shape, dtype=torch.float32, device=device)
         self.seed_index = torch.arange(seeds, device=device)[:, None]
         self.added = 0  # transitions added per seed, ever
 
@@ -403,14 +414,11 @@ def main(argv=None):
     eval_envs = [make_env(args.env, seed + 100) for seed in seeds]
     obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
     rngs = [torch.Generator(device).manual_seed(seed) for seed in seeds]  # each seed's own random stream
-    try:  # sizes too large for this machine are bad input too
-        agent = make_agent(args, obs_dim, act_dim, envs[0].action_space.low, envs[0].action_space.high, rngs)
-        buffer = ReplayBuffer(len(seeds), args.buffer_size, obs_dim, act_dim, device)  # its pages are touched as it fills
-    except (RuntimeError, MemoryError) as error:
-        fail(f"cannot allocate the networks and the replay buffer: {error}")
+    agent = make_agent(args, obs_dim, act_dim, envs[0].action_space.low, envs[0].action_space.high, rngs)
     if args.eval_only:
         return evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim)
     checkpoints = load_checkpoints(args, seeds, obs_dim, act_dim) if args.resume else None
+    buffer = allocate_buffer(args, agent, seeds, obs_dim, act_dim, device)  # once the run is sized against what is free
     runs = Runs(args, seeds, device, checkpoints)  # the run folders, made once every input has been checked
     start_step, updates, refill = runs.restore(checkpoints, agent, buffer, rngs, envs) if checkpoints else (0, 0, False)
     update_after = start_step + args.learning_starts if refill else args.learning_starts
@@ -424,7 +432,7 @@ def main(argv=None):
     done = np.ones(len(seeds), dtype=bool)  # each seed's episode ended: its env resets before the next step
     returns, lengths = np.zeros(len(seeds)), np.zeros(len(seeds), dtype=int)
     interval, step = Interval(len(seeds)), start_step
-    with runs, StopOnSignal() as stop:
+    with StopOnSignal() as stop:
         for step in range(start_step + 1, args.total_timesteps + 1):
             for k in np.flatnonzero(done):  # a new episode for each seed whose last one ended
                 obs[k], _ = envs[k].reset()
@@ -434,7 +442,8 @@ def main(argv=None):
                 action = np.stack([env.action_space.sample() for env in envs])
             else:
                 action = act(policy, obs, args.exploration_noise, rngs)
-                runs.end_seeds_where(~np.isfinite(action).all(1), f"non-finite actor output at step {step}")
+                for k in np.flatnonzero(~np.isfinite(action).all(1) & np.array(runs.alive)):
+                    runs.end(k, f"non-finite actor output at step {step}")
             next_obs, reward, terminated = obs.copy(), np.zeros(len(seeds)), np.zeros(len(seeds), dtype=bool)
             for k in runs.training():
                 next_obs[k], reward[k], terminated[k], truncated, _ = envs[k].step(action[k])
@@ -443,7 +452,7 @@ def main(argv=None):
             buffer.add(obs, action, reward, terminated, next_obs)
             returns, lengths, obs = returns + reward, lengths + 1, next_obs
             for k in np.flatnonzero(done):
-                interval.episode(k, returns[k], lengths[k])
+                interval.episodes[k].append((returns[k], lengths[k]))
 
             # One update per env step after the burn-in; actor and targets every k-th update
             if step > update_after:
@@ -454,21 +463,19 @@ def main(argv=None):
             evaluation = None
             if step % args.eval_every == 0 or step == args.total_timesteps:
                 evaluation = evaluate(agent.actor, eval_envs, seeds, args.eval_episodes, runs.alive)
-            if evaluation is not None or step % args.log_every == 0 or stop.signal or step == args.stop_after_step:
+            last = stop.signal or step in (args.stop_after_step, args.total_timesteps)
+            if evaluation is not None or step % args.log_every == 0 or last:
                 runs.write_rows(step, interval, evaluation)  # (a partial interval when stopping, so no log is lost)
-            if args.checkpoint_every and step % args.checkpoint_every == 0:
-                runs.save(step, updates, agent, buffer, rngs, envs, done)
-            if stop.signal or step == args.stop_after_step:
+            if args.checkpoint_every and step % args.checkpoint_every == 0 or last and args.save_model:
+                runs.save(step, updates, agent, buffer, rngs, envs, done)  # (a failure leaves the last checkpoint)
+            if last:
                 break
-    # Reached only after the loop ended or stopped cleanly (a failure above leaves the last checkpoint)
-    if args.save_model:
-        runs.save(step, updates, agent, buffer, rngs, envs, done)
     return runs.finish(step, stop.signal, agent.actor)
 
 
 # =============================================================================================
-# Plumbing: run folders, metrics.csv, checkpoints and resume, signals, video. None of it is the
-# algorithm: a reader can stop here.
+# Plumbing: run folders, metrics.csv, checkpoints and resume, memory and disk, signals, video. None of
+# it is the algorithm: a reader can stop here.
 # =============================================================================================
 COLUMNS = ["step", "time", "sps", "train_return", "train_length", "train_episodes", "eval_return", "eval_std",
            "eval_success", "critic_loss", "actor_loss", "q_mean", "propensity_accuracy", "beta_mean",
@@ -476,6 +483,9 @@ COLUMNS = ["step", "time", "sps", "train_return", "train_length", "train_episode
 NETWORKS = ("actor", "critic", "actor_target", "critic_target")
 START = int(time.time())  # in the default run names
 OPTIMIZERS = ("actor_opt", "critic_opt")
+MARGIN = 0.9  # a run may plan to take at most this share of the memory and of the disk that are free at its start
+PIECE = 2**26  # bytes of buffer rows that a checkpoint copies at a time as it saves or loads them
+CGROUP = Path("/sys/fs/cgroup")
 
 
 def run_dirs(args, seeds):
@@ -504,45 +514,93 @@ def check_paths(args, seeds):
             fail(f"cannot write the run folder {folder}: {there} is not writable")
 
 
+def needs(args, agent, obs_dim, act_dim):
+    """A run's peak in bytes: memory (every seed's buffer rows, the gradients and Adam moments still to come, a PIECE
+    of a checkpoint) and disk (model.pt twice as it is replaced; the ring's rows as buffer chunks, and once the ring
+    wraps, the rows of two checkpoints more)."""
+    rows, row = min(args.buffer_size, args.total_timesteps), 4 * (2 * obs_dim + act_dim + 2)
+    params = 4 * sum(p.numel() for net in agent[:2] for p in net.parameters())  # every seed's actor and critics
+    wraps = 2 * min(rows, args.checkpoint_every or rows) if args.total_timesteps > args.buffer_size else 0
+    return args.num_seeds * rows * row + 3 * params + PIECE, 8 * params + args.save_buffer * args.num_seeds * (rows + wraps) * row
+
+
+def free_memory(device):
+    """Bytes this process may still allocate, by source: on CUDA the GPU's free memory; else the host's MemAvailable,
+    the limit less the usage (less the inactive file cache, which the kernel reclaims) of its memory cgroup and of
+    each ancestor (v2, or v1), and SLURM's allocation less this process's resident size. Unreadable ones are left out."""
+    if device.type == "cuda":
+        return {"GPU": torch.cuda.mem_get_info(device)[0]}
+
+    def read(path, key=r"\A"):  # the number after `key` in a file, or None
+        match = re.search(key + r"\s*(\d+)\s", Path(path).read_text() + " ", re.M) if Path(path).is_file() else None
+        return int(match[1]) if match else None
+    kb, env, cgroups = read("/proc/meminfo", "MemAvailable:"), os.environ, Path("/proc/self/cgroup")
+    free = {} if kb is None else {"host": 1024 * kb}
+    for _, controllers, path in (line.split(":", 2) for line in (cgroups.read_text().splitlines() if cgroups.is_file() else [])):
+        v1, own = "memory" in controllers.split(","), Path(path.lstrip("/"))
+        root = CGROUP / ("memory" if v1 else "" if (CGROUP / "cgroup.controllers").is_file() else "unified")
+        names = ("limit_in_bytes", "usage_in_bytes", "total_inactive_file") if v1 else ("max", "current", "inactive_file")
+        for folder in (root / up for up in (own, *own.parents)) if v1 or not controllers else ():
+            limit, usage = read(folder / f"memory.{names[0]}"), read(folder / f"memory.{names[1]}")
+            if limit is not None and usage is not None and limit < 2**62:  # (v1 writes "no limit" as 2^63 - 4096)
+                spare = limit - usage + (read(folder / "memory.stat", "^" + names[2]) or 0)
+                free["cgroup"] = min(free.get("cgroup", spare), spare)
+    slurm = int(env.get("SLURM_MEM_PER_NODE", 0)) or int(env.get("SLURM_MEM_PER_CPU", 0)) * int(env.get("SLURM_CPUS_ON_NODE", 1))
+    if slurm:
+        free["SLURM"] = slurm * 2**20 - 1024 * (read("/proc/self/status", "VmRSS:") or 0)
+    return free
+
+
+def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
+    """The replay buffer, of at most --total-timesteps rows (the ring cannot wrap before the last step). With
+    --check-resources, first refused in one line if its run's peak (needs) is over MARGIN of the free memory or disk,
+    then its pages written at once, under a lock, so that runs started at one moment check one after the other."""
+    (memory, disk), folders, gb = needs(args, agent, obs_dim, act_dim), run_dirs(args, seeds), lambda n: f"{n / 1e9:.2f} GB"
+    with open(os.open(Path(tempfile.gettempdir()) / "ddpg-kit.lock", os.O_RDONLY | os.O_CREAT, 0o666)) as lock:
+        if args.check_resources and os.name == "posix":
+            import fcntl
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released as the file closes
+        free, there = free_memory(device), next(p for p in (folders[0], *folders[0].parents) if p.exists())
+        disk -= sum(f.stat().st_size for d in folders for f in (d / "buffer").glob("*.npy"))  # a resumed run's chunks
+        if args.check_resources and not free:
+            print(f"cannot read the free memory of this machine: the run's {gb(memory)} at its peak are not checked")
+        if args.check_resources and free and memory > MARGIN * min(free.values()):
+            fail(f"the run needs {gb(memory)} of {'GPU ' * (device.type == 'cuda')}memory at its peak (replay buffers of "
+                 f"{len(seeds)} seeds x {min(args.buffer_size, args.total_timesteps)} rows, networks), over {MARGIN:.0%} "
+                 f"of what is free ({', '.join(f'{k} {gb(v)}' for k, v in free.items())}): use fewer --num-seeds or a "
+                 "smaller --buffer-size (or --no-check-resources)")
+        if args.check_resources and disk > MARGIN * shutil.disk_usage(there).free:
+            fail(f"the run's checkpoints need {gb(disk)} more disk (model.pt, replay buffer chunks), over {MARGIN:.0%} of "
+                 f"the {gb(shutil.disk_usage(there).free)} free under {there}: use --no-save-buffer, a smaller "
+                 "--buffer-size or another --output-dir (or --no-check-resources)")
+        try:
+            return ReplayBuffer(len(seeds), min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device,
+                                hold=args.check_resources)
+        except (RuntimeError, MemoryError) as error:
+            fail(f"cannot allocate the replay buffer: {error}")
+
+
 class Interval:
     """Each seed's update statistics, summed on the device and read once per row, and its finished episodes."""
 
     def __init__(self, seeds):
-        self.seeds = seeds
-        self.reset()
+        self.seeds, self.sums, self.counts, self.episodes = seeds, [None, None], [0, 0], [[] for _ in range(seeds)]
 
-    def reset(self):
-        self.critic = self.actor = None
-        self.n_critic = self.n_actor = 0
-        self.returns, self.lengths = [[] for _ in range(self.seeds)], [[] for _ in range(self.seeds)]
-
-    def add(self, critic_stats, actor_stats):
-        self.critic = critic_stats if self.critic is None else self.critic + critic_stats
-        self.n_critic += 1
-        if actor_stats is not None:
-            self.actor = actor_stats if self.actor is None else self.actor + actor_stats
-            self.n_actor += 1
-
-    def episode(self, k, episode_return, length):
-        self.returns[k].append(float(episode_return))
-        self.lengths[k].append(int(length))
+    def add(self, *stats):
+        """The critics' statistics, and the actor's (None where the actor was not updated)."""
+        for i, s in enumerate(stats):
+            if s is not None:
+                self.sums[i], self.counts[i] = s if self.sums[i] is None else self.sums[i] + s, self.counts[i] + 1
 
     def rows(self):
         """Each seed's means over the interval, then a new interval."""
-        critic = (self.critic / self.n_critic).tolist() if self.n_critic else None
-        actor = (self.actor / self.n_actor).tolist() if self.n_actor else None
-        rows = []
-        for k in range(self.seeds):
-            row = {}
-            if self.returns[k]:
-                row.update(train_return=float(np.mean(self.returns[k])), train_length=float(np.mean(self.lengths[k])),
-                           train_episodes=len(self.returns[k]))
-            if critic:
-                row["critic_loss"], row["q_mean"] = critic[k]
-            if actor:
-                row.update(zip(["actor_loss", "propensity_accuracy", "beta_mean", "beta_tilde_mean", "ess"], actor[k]))
-            rows.append(row)
-        self.reset()
+        critic, actor = ((s / n).tolist() if n else None for s, n in zip(self.sums, self.counts))
+        rows = [dict(zip(("train_return", "train_length"), map(float, np.mean(e, 0))), train_episodes=len(e)) if e else {}
+                for e in self.episodes]
+        for k, row in enumerate(rows):
+            row.update(zip(("critic_loss", "q_mean"), critic[k]) if critic else ())
+            row.update(zip(("actor_loss", "propensity_accuracy", "beta_mean", "beta_tilde_mean", "ess"), actor[k]) if actor else ())
+        self.__init__(self.seeds)
         return rows
 
 
@@ -551,17 +609,15 @@ class StopOnSignal:
     repeated SIGTERM does not: a scheduler may send it to the process and its group both)."""
 
     def __enter__(self):
-        self.signal = None
-        self.previous = {s: signal.signal(s, self.handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        self.signal, self.previous = None, {s: signal.signal(s, self.handle) for s in (signal.SIGINT, signal.SIGTERM)}
         return self
 
     def handle(self, signum, frame):
-        if self.signal is not None:
-            if signum == signal.SIGINT:
-                raise KeyboardInterrupt
-            return
-        self.signal = signal.Signals(signum).name
-        print(f"\n{self.signal}: finishing this step, then saving and exiting (again to quit at once)", flush=True)
+        if self.signal is None:
+            self.signal = signal.Signals(signum).name
+            print(f"\n{self.signal}: finishing this step, then saving and exiting (again to quit at once)", flush=True)
+        elif signum == signal.SIGINT:
+            raise KeyboardInterrupt
 
     def __exit__(self, *exc):
         for s, handler in self.previous.items():
@@ -569,27 +625,29 @@ class StopOnSignal:
 
 
 class Runs:
-    """The run folder of each seed: config.json, metrics.csv (and tensorboard / W&B), model.pt and the
-    replay buffer's chunks beside it; and which seeds still train (one whose numbers go non-finite ends
-    alone, its folder saying where, and the others go on)."""
+    """The run folder of each seed: config.json, metrics.csv (and tensorboard / W&B), model.pt and the replay
+    buffer's chunks beside it; which seeds still train (one whose numbers go non-finite ends alone, its folder
+    saying where, and the others go on); and the step of each seed's last whole checkpoint. A file that cannot be
+    written (a full disk, a removed folder) is said in one line, leaves no partial file, and is tried again with
+    the next checkpoint or row: the run goes on."""
 
     def __init__(self, args, seeds, device, checkpoints):
         self.args, self.seeds, self.dirs = args, seeds, run_dirs(args, seeds)
-        self.alive, self.ended = [True] * len(seeds), []
+        self.alive, self.ended, self.unwritten = [True] * len(seeds), [], [""] * len(seeds)
         self.chunks = [ckpt["buffer"]["chunks"] if ckpt["buffer"] else [] for ckpt in checkpoints or [{"buffer": None}] * len(seeds)]
-        self.saved_rows = 0  # the buffer's transitions already in chunks
         start_step = checkpoints[0]["step"] if checkpoints else 0
+        self.saved_rows, self.saved_step = [0] * len(seeds), [start_step if checkpoints else None] * len(seeds)
         for folder, seed in zip(self.dirs, seeds):
-            folder.mkdir(parents=True, exist_ok=True)
             config = run_config(args, device, seed)
-            if checkpoints:
-                old = json.loads((folder / "config.json").read_text()) if (folder / "config.json").exists() else config
-                config = {**old, "resumes": old.get("resumes", []) + [config]}
-                trim_metrics(folder / "metrics.csv", start_step)
-            else:
-                (folder / "metrics.csv").write_text(",".join(COLUMNS) + "\n")
-            (folder / "config.json").write_text(json.dumps(config, indent=2))
-        self.metrics = [open(folder / "metrics.csv", "a") for folder in self.dirs]
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                if checkpoints:
+                    old = json.loads((folder / "config.json").read_text()) if (folder / "config.json").exists() else config
+                    config = {**old, "resumes": old.get("resumes", []) + [config]}
+                trim_metrics(folder / "metrics.csv", start_step if checkpoints else -1)
+                write_atomic(folder / "config.json", [json.dumps(config, indent=2).encode()])
+            except OSError as error:
+                fail(f"cannot write {error.filename} ({error.strerror})")
         self.writers, self.wandb = [], []
         if args.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -605,10 +663,6 @@ class Runs:
 
     def training(self):
         return [k for k, on in enumerate(self.alive) if on]
-
-    def end_seeds_where(self, which, message):
-        for k in np.flatnonzero(np.asarray(which) & np.array(self.alive)):
-            self.end(k, message)
 
     def end(self, k, message):
         """Seed k stops training; its logs and last good checkpoint stay, its folder's error.txt says why."""
@@ -634,8 +688,7 @@ class Runs:
             if evaluation is not None:
                 row["eval_return"], row["eval_std"], row["eval_success"] = evaluation[k]
                 self.last_eval[k] = evaluation[k][0]
-            self.metrics[k].write(format_row(row))
-            self.metrics[k].flush()
+            self.unwritten[k] = append(self.dirs[k] / "metrics.csv", self.unwritten[k] + format_row(row), step)
             scalars = {key: v for key, v in row.items() if isinstance(v, (int, float)) and math.isfinite(v)}
             for writer in self.writers[k:k + 1]:
                 for key, value in scalars.items():
@@ -653,27 +706,33 @@ class Runs:
         self.interval_start, self.interval_step = time.time(), step
 
     def save(self, step, updates, agent, buffer, rngs, envs, episode_ended):
-        """model.pt of each training seed, atomically, with the buffer rows added since the last checkpoint in
-        a new chunk file beside it; chunks no checkpoint names any more are deleted only after the rename."""
+        """model.pt of each training seed, atomically, with the buffer rows added since its last checkpoint in a new
+        chunk file beside it; chunks no checkpoint names any more are deleted after the rename. A seed whose files
+        cannot be written keeps its last checkpoint whole and tries again at the next."""
         for k in self.training():
             folder = self.dirs[k]
-            if self.args.save_buffer:
-                self.chunks[k] = save_chunk(folder, buffer, k, self.chunks[k], self.saved_rows)
-            state = {"algo": ALGO, "env": self.args.env, "hidden_size": self.args.hidden_size, "seed": self.seeds[k],
-                     "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim, "step": step, "updates": updates,
-                     "episode_boundary": bool(episode_ended[k]), "args": dataclasses.asdict(self.args),
-                     **{name: seed_slice(net.named_parameters(), k) for name, net in zip(NETWORKS, agent)},
-                     **{name: optimizer_slice(opt, k) for name, opt in zip(OPTIMIZERS, agent[4:])},
-                     "rng": {"torch": rngs[k].get_state(), "env": envs[k].unwrapped.np_random.bit_generator.state,
-                             "action_space": envs[k].action_space.np_random.bit_generator.state},
-                     "buffer": {"chunks": self.chunks[k], "added": buffer.added, "capacity": buffer.capacity}
-                     if self.args.save_buffer else None}
-            save_atomic(state, folder / "model.pt")
-            named = {name for *_, name in self.chunks[k]} if self.args.save_buffer else set()
-            for chunk in (folder / "buffer").glob("*.npy") if (folder / "buffer").exists() else []:
-                if chunk.name not in named:
-                    chunk.unlink()
-        self.saved_rows = buffer.added
+            try:
+                chunks = save_chunk(folder, buffer, k, self.chunks[k], self.saved_rows[k]) if self.args.save_buffer else []
+                save_atomic({"algo": ALGO, "env": self.args.env, "hidden_size": self.args.hidden_size, "seed": self.seeds[k],
+                             "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim, "step": step, "updates": updates,
+                             "episode_boundary": bool(episode_ended[k]), "args": dataclasses.asdict(self.args),
+                             **{name: seed_slice(net.named_parameters(), k) for name, net in zip(NETWORKS, agent)},
+                             **{name: optimizer_slice(opt, k) for name, opt in zip(OPTIMIZERS, agent[4:])},
+                             "rng": {"torch": rngs[k].get_state(), "env": envs[k].unwrapped.np_random.bit_generator.state,
+                                     "action_space": envs[k].action_space.np_random.bit_generator.state},
+                             "buffer": {"chunks": chunks, "added": buffer.added, "capacity": buffer.capacity}
+                             if self.args.save_buffer else None}, folder / "model.pt")
+            except OSError as error:
+                print(f"step {step}: cannot write {error.filename} ({error.strerror}): {self.kept(k)}", flush=True)
+                continue
+            self.chunks[k], self.saved_rows[k], self.saved_step[k] = chunks, buffer.added, step
+            for chunk in set((folder / "buffer").glob("*.npy")) - {folder / "buffer" / name for *_, name in chunks}:
+                chunk.unlink()
+
+    def kept(self, k):
+        """Where seed k's last whole checkpoint is, in words."""
+        return (f"seed {self.seeds[k]} keeps its checkpoint of step {self.saved_step[k]}, {self.dirs[k] / 'model.pt'}"
+                if self.saved_step[k] is not None else f"seed {self.seeds[k]} has no checkpoint yet")
 
     def restore(self, checkpoints, agent, buffer, rngs, envs):
         """Each seed's networks, optimizers, random streams and buffer from its checkpoint; returns the step, the
@@ -689,33 +748,30 @@ class Runs:
         saved = [ckpt["buffer"] for ckpt in checkpoints]
         refill = any(b is None for b in saved) or len({(b["added"], b["capacity"]) for b in saved}) > 1
         if refill:
-            self.chunks = [[] for _ in checkpoints]
             print(f"resuming without a saved replay buffer: refilling it with {self.args.learning_starts} steps of "
                   "the resumed policy (with its exploration noise) before the next update")
-        elif not load_buffer(self.dirs, buffer, saved):
-            self.chunks, self.saved_rows = [[] for _ in checkpoints], 0
+        if not refill and load_buffer(self.dirs, buffer, saved):
+            self.saved_rows = [buffer.added] * len(checkpoints)
         else:
-            self.saved_rows = buffer.added
+            self.chunks = [[] for _ in checkpoints]
         if not all(ckpt["episode_boundary"] for ckpt in checkpoints):
             print("the checkpoint fell mid-episode: the resumed run starts a new episode")
         print(f"resumed {', '.join(map(str, self.dirs))} at step {checkpoints[0]['step']}")
         return checkpoints[0]["step"], checkpoints[0]["updates"], refill
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        for f in self.metrics:
-            f.close()
-
     def finish(self, step, stopped_by, actor):
-        """The end of a run: close the writers, say how it ended, and the video if asked."""
+        """The end of a run: close the writers, say how it ended (exit status 1 where a seed's last checkpoint could
+        not be written), and the video if asked."""
         for writer in self.writers:
             writer.close()
         for run in self.wandb:
             run.finish()
         resume = (self.dirs[0] / "model.pt" if len(self.seeds) == 1 else Path(self.args.resume) if self.args.resume
                   else run_dirs(self.args, ["{seed}"] * len(self.seeds))[0] / "model.pt")  # the path with {seed}
+        unsaved = [k for k in self.training() if self.args.save_model and self.saved_step[k] != step]
+        if unsaved:
+            fail(f"the checkpoint of step {step} could not be written: " + "; ".join(map(self.kept, unsaved))
+                 + (" (resume the seeds of each step as a group)" if len(set(self.saved_step)) > 1 else ""))
         if stopped_by:
             raise SystemExit(f"stopped by {stopped_by} at step {step}; logs in {', '.join(map(str, self.dirs))}"
                              + (f"; continue with --resume {resume}" if self.args.save_model else ""))
@@ -727,8 +783,6 @@ class Runs:
               f"eval return {' '.join(f'{v:.2f}' for v in self.last_eval)}; logs in {', '.join(map(str, self.dirs))}")
         return {"run_dirs": [str(d) for d in self.dirs], "run_dir": str(self.dirs[0]), "step": step,
                 "eval_returns": self.last_eval, "eval_return": self.last_eval[0]}
-
-
 def seed_slice(named_tensors, k):
     return {name: t.detach()[k].cpu().clone() for name, t in named_tensors}
 
@@ -751,55 +805,82 @@ def put_optimizer_slice(opt, saved, k):
         if not opt.state[p]:  # a fresh optimizer: the moments of every seed, filled in one by one
             opt.state[p] = {key: torch.zeros_like(p) if v.dim() else v.to(p.device) for key, v in state.items()}
         for key, v in state.items():
-            if v.dim():
-                opt.state[p][key][k] = v.to(p.device)
-            else:
-                opt.state[p][key].copy_(v)
+            (opt.state[p][key][k] if v.dim() else opt.state[p][key]).copy_(v)
 
 
 def save_chunk(folder, buffer, k, chunks, saved_rows):
     """The transitions [saved_rows, added) of seed k still in the ring, as a new chunk file
-    buffer/first-last-of-capacity.npy (written, flushed and synced before the checkpoint names it; the capacity
-    in the name, as a resume under another one numbers the rows anew); returns the chunks the checkpoint names."""
-    first, last = max(saved_rows, buffer.added - buffer.capacity), buffer.added
+    buffer/first-last-of-capacity.npy written a PIECE at a time (synced before the checkpoint names it; the capacity
+    in the name, as a resume under another one may number the rows anew); returns the chunks the checkpoint names."""
+    first, last, width = max(saved_rows, buffer.added - buffer.capacity), buffer.added, buffer.data.shape[-1]
     chunks = [c for c in chunks if c[1] > last - buffer.capacity]  # the chunks still (partly) in the ring
     if last > first:
-        name = f"{first:012d}-{last:012d}-of-{buffer.capacity}.npy"
+        name, step, header = f"{first:012d}-{last:012d}-of-{buffer.capacity}.npy", max(1, PIECE // (4 * width)), io.BytesIO()
+        np.lib.format.write_array_header_1_0(header, {"descr": np.dtype("float32").str, "fortran_order": False, "shape": (last - first, width)})
+        pieces = (buffer.data[k, torch.arange(t, min(t + step, last)) % buffer.capacity].cpu().numpy()
+                  for t in range(first, last, step))
         (folder / "buffer").mkdir(exist_ok=True)
-        rows = buffer.data[k, torch.arange(first, last) % buffer.capacity].cpu().numpy()
-        tmp = folder / "buffer" / (name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.save(f, rows)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, folder / "buffer" / name)
+        write_atomic(folder / "buffer" / name, itertools.chain([header.getvalue()], pieces))
         chunks = [c for c in chunks if c[2] != name] + [[first, last, name]]
     return chunks
 
 
 def load_buffer(folders, buffer, saved):
-    """Each seed's transitions from the chunks its checkpoint names, those that were in its ring then: under
-    the same capacity each back in row t % capacity, as they were; under another, the newest that fit, oldest
-    first from row 0. Returns whether they kept their numbering (else the next checkpoint writes them anew)."""
-    same = saved[0]["capacity"] == buffer.capacity
+    """Each seed's transitions from the chunks its checkpoint names that were in its ring then, a PIECE at a time:
+    each back in row t % capacity where that numbering holds (the same capacity, or a ring that has not wrapped and
+    fits), else the newest that fit, oldest first from row 0. Returns whether the numbering held (else the next
+    checkpoint writes the rows anew)."""
+    added, capacity, step = saved[0]["added"], saved[0]["capacity"], max(1, PIECE // (4 * buffer.data.shape[-1]))
+    same = capacity == buffer.capacity or added <= min(capacity, buffer.capacity)
+    oldest = added - min(added, capacity, buffer.capacity if not same else added)  # the first transition kept
     for k, (folder, s) in enumerate(zip(folders, saved)):
-        oldest = s["added"] - min(s["added"], s["capacity"])
-        parts = [np.load(folder / "buffer" / name)[max(oldest - first, 0):] for first, last, name in sorted(s["chunks"]) if last > oldest]
-        rows = torch.from_numpy(np.concatenate(parts)).to(buffer.data.device)
-        index = torch.arange(oldest, s["added"]) % buffer.capacity if same else torch.arange(min(len(rows), buffer.capacity))
-        buffer.data[k, index] = rows[len(rows) - len(index):]
-    buffer.added = saved[0]["added"] if same else min(saved[0]["added"], saved[0]["capacity"], buffer.capacity)
+        for first, last, name in s["chunks"]:
+            rows = np.load(folder / "buffer" / name, mmap_mode="r")
+            for t in range(max(first, oldest), last, step):
+                index = torch.arange(t, min(t + step, last))
+                piece = torch.from_numpy(np.array(rows[t - first:t - first + len(index)])).to(buffer.data.device)
+                buffer.data[k, index % buffer.capacity if same else index - oldest] = piece
+    buffer.added = added if same else added - oldest
     return same
 
 
+def write_atomic(path, pieces):
+    """The bytes-like pieces into path.tmp, flushed and synced, then renamed over path: a kill or a failed write at
+    any moment leaves the old file whole and no partial one. An OSError names path."""
+    tmp = Path(f"{path}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            for piece in pieces:
+                f.write(piece)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        error.filename = str(path)
+        raise
+
+
 def save_atomic(obj, path):
-    """torch.save to a temporary file, flushed and synced, then renamed: a kill at any moment leaves the old file whole."""
-    tmp = Path(str(path) + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """torch.save(obj) into path by write_atomic (serialised in memory first: on a full disk torch.save's own file
+    writer fails with a RuntimeError, not an OSError)."""
+    data = io.BytesIO()
+    torch.save(obj, data)
+    write_atomic(path, [data.getbuffer()])
+
+
+def append(path, rows, step):
+    """rows appended to path; returns "" or, where the write fails, the rows (the file cut back to its old size)."""
+    size = path.stat().st_size if path.exists() else 0
+    try:
+        with open(path, "a") as f:
+            f.write(rows)
+        return ""
+    except OSError as error:
+        with contextlib.suppress(OSError):
+            os.truncate(path, size)
+        print(f"step {step}: cannot write {path} ({error.strerror}): its rows are tried again with the next", flush=True)
+        return rows
 
 
 def load_checkpoint(path, args, obs_dim, act_dim, seed=None):
@@ -837,37 +918,44 @@ def load_checkpoints(args, seeds, obs_dim, act_dim):
 
 
 def evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim):
-    """--eval-only: the deterministic evaluation of one checkpoint's actor (and its video, if asked)."""
+    """--eval-only: the deterministic evaluation of one checkpoint's actor (and its GIF, if asked), its episodes
+    seeded as in its run (from the checkpoint's seed) unless --seed is given."""
     ckpt = load_checkpoint(args.checkpoint, args, obs_dim, act_dim)
+    seeds = seeds if args.seed_given else [ckpt["seed"]]
     put_slice(agent.actor.named_parameters(), ckpt["actor"], 0)
     [(mean, std, success)] = evaluate(agent.actor, eval_envs, seeds, args.eval_episodes)
     print(f"eval return {mean:.2f} +- {std:.2f} over {args.eval_episodes} episodes"
-          + ("" if math.isnan(success) else f", success rate {success:.2f}") + f" (step {ckpt['step']})")
+          + ("" if math.isnan(success) else f", success rate {success:.2f}") + f" (step {ckpt['step']}, seed {seeds[0]})")
     if args.capture_video:
         record_video(agent.actor, args.env, seeds, [Path(args.checkpoint).parent])
     return {"eval_return": mean, "eval_std": std, "eval_success": success}
 
 
 def record_video(actor, env_id, seeds, folders):
-    """One deterministic episode of each seed as an mp4 in folder/videos; says why not where it cannot."""
+    """The first episode of an evaluation of each seed (seeded seed + 100, so its return is a logged one) as a GIF,
+    folder/videos/eval-seed<seed>.gif, at half the render's size and at most 25 frames a second (about 1-2 MB for
+    1000 steps of Hopper); says why not where it cannot."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
-        from gymnasium.utils.save_video import save_video
+        import imageio.v3 as iio
         envs = [make_env(env_id, seed, render_mode="rgb_array_list") for seed in seeds]
-        evaluate(actor, envs, seeds, 1)
-        for env, folder in zip(envs, folders):
-            save_video(env.render(), str(folder / "videos"), fps=env.metadata.get("render_fps", 30), name_prefix="eval")
-            print(f"video written to {folder / 'videos'}")
+        for env, seed, folder, (episode_return, *_) in zip(envs, seeds, folders, evaluate(actor, envs, seeds, 1)):
+            fps, path = env.metadata.get("render_fps", 30), folder / "videos" / f"eval-seed{seed}.gif"
+            path.parent.mkdir(exist_ok=True)
+            frames = np.stack(env.render()[::max(1, round(fps / 25))])[:, ::2, ::2]
+            iio.imwrite(path, frames, duration=1000 * max(1, round(fps / 25)) / fps, loop=0)
+            print(f"GIF of an episode of return {episode_return:.2f} written to {path}")
     except Exception as error:  # no EGL/OSMesa renderer on this machine
-        print(f"no video: {type(error).__name__}: {error} (needs moviepy and MUJOCO_GL=egl or osmesa)")
+        print(f"no video: {type(error).__name__}: {error} (needs imageio and MUJOCO_GL=egl or osmesa)")
 
 
 def trim_metrics(path, last_step):
-    """On resume: drop rows past the checkpoint's step and a partial last line, so no step repeats."""
+    """metrics.csv without the rows past last_step (on resume, the checkpoint's step) and a partial last line, so
+    that no step repeats; a new one with its header alone."""
     lines = path.read_text().splitlines(keepends=True) if path.exists() else []
     keep = [line for line in lines[1:] if line.endswith("\n") and len(line.split(",")) == len(COLUMNS)
             and int(line.split(",")[0]) <= last_step]
-    path.write_text("".join(lines[:1] + keep) if lines else ",".join(COLUMNS) + "\n")
+    write_atomic(path, [("".join(lines[:1] + keep) if lines else ",".join(COLUMNS) + "\n").encode()])
 
 
 def run_config(args, device, seed):
@@ -878,16 +966,12 @@ def run_config(args, device, seed):
                                 text=True, timeout=10).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         commit = None
-    try:
-        import mujoco
-        mujoco_version = mujoco.__version__
-    except ImportError:
-        mujoco_version = None
+    installed = {(d.metadata["Name"] or "").lower(): d.version for d in importlib.metadata.distributions()}  # (no import)
     return {"algo": ALGO, "args": {**dataclasses.asdict(args), "seed": seed, "group": [args.seed, args.num_seeds]},
             "argv": sys.argv, "device": str(device), "threads": torch.get_num_threads(),
             "file_sha256": hashlib.sha256(source.read_bytes()).hexdigest(), "git_commit": commit,
-            "python": sys.version.split()[0], "torch": torch.__version__, "gymnasium": gym.__version__,
-            "mujoco": mujoco_version, "numpy": np.__version__, "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+            "python": sys.version.split()[0], **{p: installed.get(p) for p in ("torch", "gymnasium", "mujoco", "numpy")},
+            "started": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def format_row(row):

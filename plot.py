@@ -6,10 +6,12 @@ Reads DIR/*/config.json and metrics.csv, groups the runs by experiment (--exp-na
 (from the run name <experiment>__<env>__<method...>__s<seed>, else the algorithm), and writes for
 each experiment results/<experiment>.md (final deterministic eval return and mean training return
 over the last 10 % of steps, mean +- population std over seeds and each seed's value, next to the
-paper's numbers; the training wall time) and results/<experiment>.png (eval-return curves, mean +-
-std over seeds; propensity accuracy and mean beta where there are propensity runs; success rate
-where the env reports one). Partial sweeps work: the tables hold the finished runs and say which
-runs are unfinished or missing.
+paper's numbers; the training wall time; for the methods with propensity columns, the classifier's
+accuracy, mean raw beta, mean beta~ and ESS over the last 10 % of steps and the coefficient of
+variation of mean beta after the first 10 %, as the same summaries) and results/<experiment>.png
+(eval-return curves, mean +- std over seeds; those four propensity quantities where there are
+propensity runs; success rate where the env reports one). Partial sweeps work: the tables hold the
+finished runs and say which runs are unfinished or missing.
 Budgets: where an env has runs of several budgets (--total-timesteps), there is one table set (and
 one eval-return panel per env) per budget B, largest first: the envs with runs of B, and every
 method with runs of at least B there; a longer run counts as its first B steps (its rows up to
@@ -41,6 +43,19 @@ PAPER_RETURN = {
 PAPER_SUCCESS = {("AdroitHandDoor", "td3"): 0, ("AdroitHandDoor", "ddpgpp"): 34}
 ENV_ORDER = ["HalfCheetah", "Walker2d", "Hopper", "Humanoid", "Ant", "Swimmer"]
 ALGO_ORDER = ["ddpg", "td3", "ddpgpp"]
+# ddpgpp.py --propensity's columns of metrics.csv, each row the mean over the updates of its log interval:
+# column, table title, what it is, panel title
+PROPENSITY = [
+    ("propensity_accuracy", "Propensity classifier accuracy", "Accuracy of the logistic classifier that tells the "
+     "batch's buffer actions from the actor's actions at the same states (0.5: it cannot tell them apart, the "
+     "paper's ideal)", "propensity classifier accuracy"),
+    ("beta_mean", "Mean β (raw)", "Mean over the batch of the raw propensity β = exp(−(w·u + b)) at the buffer "
+     "actions (the β of the paper's text on Fig. 4b)", r"mean $\beta$ (raw)"),
+    ("beta_tilde_mean", "Mean β̃", "Mean over the batch of β̃, β min-max normalised over the batch to [0, 1]: the "
+     "weights of the actor's update", r"mean $\tilde{\beta}$ (actor weights)"),
+    ("ess", "Effective sample size (fraction of the batch)", "Kish effective sample size of the β̃ weights over the "
+     "batch size n, (Σ β̃)² / (n Σ β̃²)", "ESS / batch size"),
+]
 
 
 def base(env):
@@ -99,7 +114,8 @@ def load_runs(runs_dir):
         steps = metrics["step"]
         runs.append({"name": folder.name, "exp": exp, "env": args["env"], "label": label, "seed": args["seed"],
                      "total": args["total_timesteps"], "metrics": metrics, "cut": False,
-                     "finished": reached(metrics, args["total_timesteps"]), "step": int(steps[-1]) if len(steps) else 0})
+                     "finished": reached(metrics, args["total_timesteps"]),
+                     "step": int(steps[-1]) if len(steps) else 0})
     return runs, problems
 
 
@@ -134,10 +150,39 @@ def final(run, column):
     return float(values[-1]) if values is not None and len(values) else math.nan
 
 
+def has_propensity(run):
+    """Whether metrics.csv has a propensity accuracy (a ddpgpp.py --propensity run past learning starts)."""
+    return bool(np.isfinite(run["metrics"].get("propensity_accuracy", [np.nan])).any())
+
+
+def after(run, share):
+    """Which rows of metrics.csv lie after `share` of the run's steps (0.9: in its last 10 %)."""
+    return run["metrics"]["step"] > share * run["total"]
+
+
+def past(run, column, share):
+    """The finite values of `column` in the rows after `share` of the run's steps."""
+    values = run["metrics"].get(column, np.full(len(run["metrics"]["step"]), np.nan))[after(run, share)]
+    return values[np.isfinite(values)]
+
+
+def late_mean(run, column):
+    """Mean of `column` over the rows in the last 10 % of steps that have a value."""
+    values = past(run, column, 0.9)
+    return float(values.mean()) if len(values) else math.nan
+
+
+def variation(run, column="beta_mean"):
+    """Coefficient of variation (%) of `column` over the rows after the first 10 % of steps: population std /
+    mean."""
+    values = past(run, column, 0.1)
+    return float(values.std() / values.mean() * 100) if len(values) else math.nan
+
+
 def late_train_return(run):
     """Mean training return over the last 10 % of steps, each row weighted by its train_episodes."""
     m = run["metrics"]
-    late = (m["step"] > 0.9 * run["total"]) & ~np.isnan(m["train_return"]) & (m["train_episodes"] > 0)
+    late = after(run, 0.9) & ~np.isnan(m["train_return"]) & (m["train_episodes"] > 0)
     weights = m["train_episodes"][late]
     return float(np.sum(m["train_return"][late] * weights) / np.sum(weights)) if weights.sum() else math.nan
 
@@ -153,16 +198,16 @@ def wall_minutes(run):
     return float((ends.sum() + times[-1]) / 60)
 
 
-def summary(values, scale=1.0):
+def summary(values, scale=1.0, decimals=None):
     """'mean ± std (n=k): v1, v2, ...' of the finite values (given in seed order), population std
-    (ddof=0); the values as integers, or with 1 decimal where all are below 100 in size; '–' when
-    there are none."""
+    (ddof=0); the values as integers, or with 1 decimal where all are below 100 in size, and mean and
+    std with 1 decimal; all with `decimals` where given; '–' when there are none."""
     values = np.array([v * scale for v in values if not math.isnan(v)])
     if not len(values):
         return "–"
-    decimals = 1 if np.abs(values).max() < 100 else 0
-    each = ", ".join(f"{v:.{decimals}f}" for v in values)
-    return f"{values.mean():.1f} ± {values.std():.1f} (n={len(values)}): {each}"
+    places, mean_places = (decimals, decimals) if decimals is not None else (int(np.abs(values).max() < 100), 1)
+    each = ", ".join(f"{v:.{places}f}" for v in values)
+    return f"{values.mean():.{mean_places}f} ± {values.std():.{mean_places}f} (n={len(values)}): {each}"
 
 
 def table(title, text, envs, labels, cells, paper=None, footnote=None):
@@ -225,18 +270,18 @@ def tables(runs, envs, budget=None):
                 f"flags and code as a run of {budget} steps, and the same computation where no resume fell mid-episode "
                 "before it; one that did starts a new episode there)." if budget else None)
 
-    def cell(value, scale=1.0):
+    def cell(value, scale=1.0, decimals=None):
         """A cell: the summary of value(run) over the finished runs, a dagger if a longer run is cut."""
         def text(env, label):
             here = done.get((env, label), [])
-            values = summary([value(r) for r in here], scale)
+            values = summary([value(r) for r in here], scale, decimals)
             return values + " †" if values != "–" and any(r["cut"] for r in here) else values
         return text
 
     lines = table(f"Final evaluation return{at}",
                   "Deterministic evaluation return at the end of training (eval_return of the last row of "
-                  "metrics.csv). Paper: Table 1 (10 seeds, 10M steps, Hopper 3M; Humanoid with propensity: its propensity table), "
-                  "comparable only at that budget.",
+                  "metrics.csv). Paper: Table 1 (10 seeds, 10M steps, Hopper 3M; Humanoid with propensity: its "
+                  "propensity table), comparable only at that budget.",
                   envs, labels, cell(lambda r: final(r, "eval_return")), PAPER_RETURN, footnote)
     lines += table(f"Training return, last 10 % of steps{at}",
                    "Mean return of the training episodes (with exploration noise) that ended in the last 10 % of "
@@ -252,7 +297,30 @@ def tables(runs, envs, budget=None):
         lines += table(f"Final success rate (%){at}", "Share of the final evaluation episodes that succeeded. "
                        "Paper: ADROIT door success rate.", envs, labels,
                        cell(lambda r: final(r, "eval_success"), 100.0), PAPER_SUCCESS, footnote)
+    lines += propensity_tables(cells, envs, labels, cell, at, footnote)
     return lines, missing(runs, envs, cells, labels, f" ({budget} steps)" if budget else "")
+
+
+def propensity_tables(cells, envs, labels, cell, at, footnote):
+    """The tables of the propensity columns, for the envs and labels with propensity runs (none without):
+    each quantity over the last 10 % of steps, and the variation of mean beta after the first 10 %."""
+    keys = [key for key, here in cells.items() if any(map(has_propensity, here))]
+    if not keys:
+        return []
+    envs = {env: steps for env, steps in envs.items() if env in {e for e, _ in keys}}
+    labels = [label for label in labels if label in {l for _, l in keys}]
+    lines = []
+    for column, title, what, _ in PROPENSITY:
+        lines += table(f"{title}, last 10 % of steps{at}", f"{what}. Mean of the run's rows of metrics.csv in the last "
+                       "10 % of steps (each row a mean over its log interval); 3 decimals.",
+                       envs, labels, cell(lambda r, column=column: late_mean(r, column), decimals=3), footnote=footnote)
+    return lines + table(
+        f"Variation of mean β after the first 10 % of steps (%){at}",
+        "Is β roughly constant during training, as in the paper's Fig. 4b (Humanoid)? The coefficient of variation "
+        "of beta_mean over the run's rows of metrics.csv after the first 10 % of steps: their population std over "
+        "their mean, in % (0: constant). It leaves out the start, where the classifier and the actor begin (the "
+        "PNG's mean-β panel shows it), and, each row being a mean over its log interval, measures the drift between "
+        "intervals, not the spread within a batch.", envs, labels, cell(variation), footnote=footnote)
 
 
 def report(exp, runs, runs_dir):
@@ -260,10 +328,10 @@ def report(exp, runs, runs_dir):
     sets = table_sets(runs)
     seeds = sorted({r["seed"] for r in runs})
     finished = sum(r["finished"] for r in runs)
-    lines = [f"# {exp}", "", f"{len(runs)} runs in `{runs_dir}` ({finished} finished), seeds {', '.join(map(str, seeds))}; "
-             "budget: the steps column. Cells are mean ± population std (numpy's default, ddof=0) over the finished "
-             "seeds, n = seeds, then each finished seed's value in seed order (integers; 1 decimal where all are "
-             "below 100 in size).", ""]
+    lines = [f"# {exp}", "", f"{len(runs)} runs in `{runs_dir}` ({finished} finished), seeds "
+             f"{', '.join(map(str, seeds))}; budget: the steps column. Cells are mean ± population std (numpy's "
+             "default, ddof=0) over the finished seeds, n = seeds, then each finished seed's value in seed order "
+             "(integers; 1 decimal where all are below 100 in size).", ""]
     if len(sets) > 1:
         lines[-2] += (" One table set per budget, largest first; a run of a larger budget that has reached a "
                       "table's budget counts there with its values at that step (†).")
@@ -291,16 +359,9 @@ def curve(runs, column):
     return steps, np.array([np.mean(by_step[s]) for s in steps]), np.array([np.std(by_step[s]) for s in steps])
 
 
-def plot(exp, runs, path):
-    """One panel of eval return per env; success rate and propensity panels where there are data."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print(f"plot.py: matplotlib is not installed, so no {path} (pip install matplotlib)", file=sys.stderr)
-        return False
-    sets = table_sets(runs)
+def panels_of(runs, sets):
+    """The panels of the PNG, (env, title, column, scale, runs) each: eval return per env (per budget
+    where there are several table sets), success rate and the propensity columns where there are data."""
     panels = []
     for env in sorted({r["env"] for r in runs}, key=env_key):
         here = [r for r in runs if r["env"] == env]
@@ -312,10 +373,22 @@ def plot(exp, runs, path):
                 panels.append((name, "eval return", "eval_return", 1.0, cut))
         if any(np.isfinite(r["metrics"].get("eval_success", [np.nan])).any() for r in here):
             panels.append((env, "eval success rate (%)", "eval_success", 100.0, here))
-        with_propensity = [r for r in here if np.isfinite(r["metrics"].get("propensity_accuracy", [np.nan])).any()]
-        if with_propensity:
-            panels.append((env, "propensity classifier accuracy", "propensity_accuracy", 1.0, with_propensity))
-            panels.append((env, "mean beta", "beta_mean", 1.0, with_propensity))
+        with_propensity = [r for r in here if has_propensity(r)]
+        panels += [(env, title, column, 1.0, with_propensity) for column, _, _, title in PROPENSITY if with_propensity]
+    return panels
+
+
+def plot(exp, runs, path):
+    """One panel of eval return per env; success rate and propensity panels where there are data."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print(f"plot.py: matplotlib is not installed, so no {path} (pip install matplotlib)", file=sys.stderr)
+        return False
+    sets = table_sets(runs)
+    panels = panels_of(runs, sets)
     cols = min(3, len(panels))
     rows = math.ceil(len(panels) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.6 * rows), squeeze=False)

@@ -1,6 +1,6 @@
 """plot.py on a tiny synthetic runs/ folder: the numbers in the tables (mean ± std, then each
 seed's value), the notes on missing and unfinished runs, the tables per budget of an experiment
-with several budgets, and the PNG."""
+with several budgets, the propensity diagnostics, and the PNG."""
 import importlib.util
 import json
 import subprocess
@@ -43,14 +43,17 @@ def runs(tmp_path):
     prop = {"propensity_accuracy": 0.6, "beta_mean": 0.3}
     write_run(runs, "quick__Hopper-v4__ddpgpp__propensity__s1", "ddpgpp", 1, rows(700, [(50, 2), (80, 0)], prop))
     # seed 2 of ddpgpp propensity is missing; a folder run.sh moved aside is ignored
-    write_run(runs, "quick__Hopper-v4__ddpgpp__propensity__s2.stale-20240101-000000", "ddpgpp", 2, rows(9999, [(0, 1), (0, 1)]))
-    write_run(runs, "Pendulum-v1__td3__1__1700000000", "td3", 1, rows(-150, [(-200, 1), (-100, 1)]), exp="", env="Pendulum-v1")
+    write_run(runs, "quick__Hopper-v4__ddpgpp__propensity__s2.stale-20240101-000000", "ddpgpp", 2,
+              rows(9999, [(0, 1), (0, 1)]))
+    write_run(runs, "Pendulum-v1__td3__1__1700000000", "td3", 1, rows(-150, [(-200, 1), (-100, 1)]), exp="",
+              env="Pendulum-v1")
     return runs
 
 
 def plot(*args, block_matplotlib=False):
     code = ("import sys, runpy; " + ("sys.modules['matplotlib'] = None; " if block_matplotlib else "")
-            + f"sys.argv = ['plot.py'] + {list(map(str, args))!r}; runpy.run_path({str(ROOT / 'plot.py')!r}, run_name='__main__')")
+            + f"sys.argv = ['plot.py'] + {list(map(str, args))!r}; "
+            + f"runpy.run_path({str(ROOT / 'plot.py')!r}, run_name='__main__')")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     return result
@@ -63,7 +66,7 @@ def test_tables_and_notes(runs, tmp_path):
     lines = md.splitlines()
     header = next(line for line in lines if line.startswith("| env |"))
     assert header == "| env | steps | ddpg | paper (ddpg) | ddpgpp propensity |"
-    final, train = [line for line in lines if line.startswith("| Hopper-v4 |")]
+    final, train, *_ = [line for line in lines if line.startswith("| Hopper-v4 |")]
     # final evals: ddpg 300, 500 -> 400 +- 100; ddpgpp propensity: 700 alone; the unfinished seed 3 left out
     assert final == "| Hopper-v4 | 1000 | 400.0 ± 100.0 (n=2): 300, 500 | 1501 | 700.0 ± 0.0 (n=1): 700 |"
     # last 10 % of steps (rows at 950 and 1000), weighted by episodes: (100 + 3 * 200) / 4 = 175 and
@@ -71,21 +74,91 @@ def test_tables_and_notes(runs, tmp_path):
     # (below 100: one decimal)
     assert train == "| Hopper-v4 | 1000 | 287.5 ± 112.5 (n=2): 175, 400 | 50.0 ± 0.0 (n=1): 50.0 |"
     assert "Final success rate" not in md
-    # a single budget: one table set, titles without a budget, no daggers
+    # a single budget: one table set, titles without a budget, no daggers; the propensity tables
+    # (test_propensity_diagnostics) of the one propensity run, whose rows all have accuracy 0.6 and
+    # beta 0.3 and no beta~ or ESS: its only method column
     assert [line for line in lines if line.startswith("## ")] == [
-        "## Final evaluation return", "## Training return, last 10 % of steps", "## Unfinished and missing runs"]
+        "## Final evaluation return", "## Training return, last 10 % of steps"] + PROPENSITY_TITLES + [
+        "## Unfinished and missing runs"]
+    assert [rows for title, rows in sections(md).items() if title in PROPENSITY_TITLES] == [
+        ["| Hopper-v4 | 1000 | 0.600 ± 0.000 (n=1): 0.600 |"], ["| Hopper-v4 | 1000 | 0.300 ± 0.000 (n=1): 0.300 |"],
+        ["| Hopper-v4 | 1000 | – |"], ["| Hopper-v4 | 1000 | – |"],
+        ["| Hopper-v4 | 1000 | 0.0 ± 0.0 (n=1): 0.0 |"]]
     assert "†" not in md and "population std (numpy's default, ddof=0)" in md and "in seed order" in md
-    for note in ("unfinished: quick__Hopper-v4__ddpg__s3 at step 500 of 1000", "missing: Hopper-v4 ddpgpp propensity seeds 2, 3"):
+    for note in ("unfinished: quick__Hopper-v4__ddpg__s3 at step 500 of 1000",
+                 "missing: Hopper-v4 ddpgpp propensity seeds 2, 3"):
         assert note in md and note in stdout
     assert "9999" not in md
     assert "matplotlib is not installed" in plot("--runs", runs, "--out", out, "quick", block_matplotlib=True).stderr
     assert not (out / "quick.png").exists() and not (out / "td3.md").exists()
 
 
-def test_run_without_a_kit_name_and_success_rate(tmp_path):
+PROPENSITY_TITLES = [
+    "## Propensity classifier accuracy, last 10 % of steps", "## Mean β (raw), last 10 % of steps",
+    "## Mean β̃, last 10 % of steps", "## Effective sample size (fraction of the batch), last 10 % of steps",
+    "## Variation of mean β after the first 10 % of steps (%)"]
+
+
+def sections(md):
+    """The table rows (header and rule left out) under each title of a report: {'## title': [row, ...]}."""
+    parts = [part.partition("\n") for part in md.split("\n## ")[1:]]
+    return {f"## {title}": [line for line in body.splitlines()
+                            if line.startswith("| ") and not line.startswith("| env |")]
+            for title, _, body in parts}
+
+
+def propensity_rows(columns, eval_at=()):
+    """Rows of metrics.csv: columns = {step: (accuracy, beta, beta~, ESS) or None (no propensity values)}, an
+    eval return at the steps `eval_at`."""
+    names = ("propensity_accuracy", "beta_mean", "beta_tilde_mean", "ess")
+    return [{"step": step, **dict(zip(names, values or ())), **({"eval_return": 1} if step in eval_at else {})}
+            for step, values in columns.items()]
+
+
+def test_propensity_diagnostics(tmp_path):
+    """The propensity tables: each column's mean over the rows in the last 10 % of steps, and the
+    coefficient of variation of beta_mean over the rows after the first 10 %, per budget (a longer run
+    cut at it); for the envs and methods with propensity runs only."""
     runs = tmp_path / "runs"
-    write_run(runs, "door-a", "td3", 1, rows(10, [(1, 1), (1, 1)], {"eval_success": 0.2}), exp="adroit", env="AdroitHandDoor-v1")
-    write_run(runs, "door-b", "td3", 2, rows(20, [(1, 1), (1, 1)], {"eval_success": 0.4}), exp="adroit", env="AdroitHandDoor-v1")
+    # seed 1, 1000 steps. Last 10 %: rows 950 and 1000 (900 is not past 0.9 * 1000); after the first 10 %:
+    # rows 500 to 1000 (100 is not past 0.1 * 1000)
+    write_run(runs, "p__Hopper-v4__ddpgpp__propensity__s1", "ddpgpp", 1, propensity_rows(
+        {100: (0.9, 0.1, 0.1, 0.1), 500: (0.8, 0.9, 0.9, 0.9), 900: (0.8, 1.1, 0.9, 0.9),
+         950: (0.6, 0.9, 0.3, 0.6), 1000: (0.5, 1.1, 0.5, 0.8)}, eval_at=[1000]), exp="p")
+    # seed 2, 2000 steps; the row at 975 has no propensity values
+    write_run(runs, "p__Hopper-v4__ddpgpp__propensity__s2", "ddpgpp", 2, propensity_rows(
+        {100: (0.9, 9.0, 0.1, 0.1), 500: (0.7, 0.5, 0.2, 0.4), 900: (0.7, 0.5, 0.2, 0.4), 950: (0.7, 0.5, 0.2, 0.4),
+         975: None, 1000: (0.7, 0.5, 0.2, 0.4), 1500: (0.99, 1.0, 0.99, 0.99), 1800: (0.99, 1.0, 0.99, 0.99),
+         1900: (0.5, 1.0, 0.6, 0.9), 2000: (0.6, 1.0, 0.8, 0.7)}, eval_at=[1000, 2000]), exp="p", total=2000)
+    # methods and envs without propensity columns: no column and no row in the propensity tables
+    write_run(runs, "p__Hopper-v4__td3__s1", "td3", 1, long_rows((1, [(1, 1), (1, 1)]), (1, [(1, 1), (1, 1)])),
+              exp="p", total=2000)
+    write_run(runs, "p__HalfCheetah-v4__td3__s1", "td3", 1, rows(300, [(1, 1), (1, 1)]), exp="p", env="HalfCheetah-v4")
+    plot("--runs", runs, "--out", tmp_path / "results", block_matplotlib=True)
+    md = (tmp_path / "results" / "p.md").read_text()
+    tables = sections(md)
+    titles = [title for title in tables if "β" in title or "ropensity" in title or "sample size" in title]
+    assert titles == [f"{title}, {budget} steps" for budget in (2000, 1000) for title in PROPENSITY_TITLES]
+    assert md.splitlines().count("| env | steps | ddpgpp propensity |") == 10
+    # 2000 steps, seed 2 alone. Last 10 %: rows 1900 and 2000, accuracy (0.5 + 0.6) / 2, beta 1, beta~
+    # (0.6 + 0.8) / 2, ESS (0.9 + 0.7) / 2; after the first 10 % (rows 500 to 2000): beta 0.5 four times and
+    # 1.0 four times, mean 0.75, std 0.25, 33.3 %
+    assert [tables[title] for title in titles[:5]] == [[f"| Hopper-v4 | 2000 | {cell} |"] for cell in (
+        "0.550 ± 0.000 (n=1): 0.550", "1.000 ± 0.000 (n=1): 1.000", "0.700 ± 0.000 (n=1): 0.700",
+        "0.800 ± 0.000 (n=1): 0.800", "33.3 ± 0.0 (n=1): 33.3")]
+    # 1000 steps: seed 1 and seed 2 cut (dagger). Seed 1: accuracy (0.6 + 0.5) / 2 = 0.55, beta (0.9 + 1.1) / 2
+    # = 1, beta~ 0.4, ESS 0.7; beta over rows 500 to 1000: 0.9, 1.1, 0.9, 1.1, mean 1, std 0.1, 10 %. Seed 2:
+    # rows 950 and 1000 (975 has no values): 0.7, 0.5, 0.2, 0.4; beta 0.5 at rows 500 to 1000 (9.0 at 100
+    # left out): 0 %
+    assert [tables[title] for title in titles[5:]] == [[f"| Hopper-v4 | 1000 | {cell} † |"] for cell in (
+        "0.625 ± 0.075 (n=2): 0.550, 0.700", "0.750 ± 0.250 (n=2): 1.000, 0.500",
+        "0.300 ± 0.100 (n=2): 0.400, 0.200", "0.550 ± 0.150 (n=2): 0.700, 0.400", "5.0 ± 5.0 (n=2): 10.0, 0.0")]
+    assert "coefficient of variation" in md and "Fig. 4b" in md and "99" not in md
+
+    runs = tmp_path / "runs"
+    for name, seed, final_eval, success in (("door-a", 1, 10, 0.2), ("door-b", 2, 20, 0.4)):
+        write_run(runs, name, "td3", seed, rows(final_eval, [(1, 1), (1, 1)], {"eval_success": success}), exp="adroit",
+                  env="AdroitHandDoor-v1")
     plot("--runs", runs, "--out", tmp_path / "results", block_matplotlib=True)
     md = (tmp_path / "results" / "adroit.md").read_text()
     assert "| AdroitHandDoor-v1 | 1000 | 15.0 ± 5.0 (n=2): 10.0, 20.0 |" in md          # label: the algorithm
@@ -134,10 +207,12 @@ def two_budgets(tmp_path):
             write_run(runs, f"mid__{env}__td3__s{seed}", "td3", seed, long_rows(at_1000, at_2000),
                       exp="mid", env=env, total=2000)
     write_run(runs, "mid__HalfCheetah-v4__ddpgpp__s1", "ddpgpp", 1,
-              long_rows((200, [(150, 1), (150, 1)]), (2500, [(2500, 1), (2500, 1)])), exp="mid", env="HalfCheetah-v4", total=2000)
+              long_rows((200, [(150, 1), (150, 1)]), (2500, [(2500, 1), (2500, 1)])), exp="mid", env="HalfCheetah-v4",
+              total=2000)
     # seed 2 is still going, past step 1000: it counts at 1000 steps; seed 10 is missing
     write_run(runs, "mid__HalfCheetah-v4__ddpgpp__s2", "ddpgpp", 2,
-              long_rows((400, [(250, 1), (250, 1)]), (0, [(0, 1), (0, 1)]), last=1500), exp="mid", env="HalfCheetah-v4", total=2000)
+              long_rows((400, [(250, 1), (250, 1)]), (0, [(0, 1), (0, 1)]), last=1500), exp="mid", env="HalfCheetah-v4",
+              total=2000)
     lr = {1: (600, [(50, 1), (70, 1)]), 2: (800, [(20, 1), (30, 1)]), 10: (1000, [(45.5, 1), (45.5, 1)])}
     for seed, at_1000 in lr.items():
         write_run(runs, f"mid__HalfCheetah-v4__ddpgpp__learning-rate-1e-3__s{seed}", "ddpgpp", seed, rows(*at_1000),
@@ -162,10 +237,12 @@ def test_tables_per_budget(two_budgets, tmp_path):
     walker = [line for line in lines if line.startswith("| Walker2d-v4 |")]
     assert len(cheetah) == 4 and len(walker) == 2    # Walker2d has no 1000-step runs: not in those tables
     # 2000 steps: the last rows, seeds in seed order (1, 2, 10); ddpgpp: the finished seed 1 alone
-    assert cheetah[0] == "| HalfCheetah-v4 | 2000 | 4000.0 ± 816.5 (n=3): 3000, 5000, 4000 | 12507 | 2500.0 ± 0.0 (n=1): 2500 | 15342 |"
+    assert cheetah[0] == ("| HalfCheetah-v4 | 2000 | 4000.0 ± 816.5 (n=3): 3000, 5000, 4000 | 12507 | "
+                          "2500.0 ± 0.0 (n=1): 2500 | 15342 |")
     assert walker[0] == "| Walker2d-v4 | 2000 | 4000.0 ± 816.5 (n=3): 3000, 5000, 4000 | 4753 | – | 5701 |"
     # training over 1800 < step <= 2000: (1000 + 2000) / 2, 3000, (2000 + 3 * 2000) / 4; ddpgpp 2500
-    assert cheetah[1] == "| HalfCheetah-v4 | 2000 | 2166.7 ± 623.6 (n=3): 1500, 3000, 2000 | 2500.0 ± 0.0 (n=1): 2500 |"
+    assert cheetah[1] == ("| HalfCheetah-v4 | 2000 | 2166.7 ± 623.6 (n=3): 1500, 3000, 2000 | "
+                          "2500.0 ± 0.0 (n=1): 2500 |")
     # 1000 steps: td3 and ddpgpp (with the still-going seed 2) at their row 1000 (the last rows would give
     # 3000, 5000, 4000), daggered; the 1000-step runs as they are (training returns below 100: one decimal)
     assert cheetah[2] == ("| HalfCheetah-v4 | 1000 | 500.0 ± 163.3 (n=3): 300, 500, 700 † | 12507 | "
@@ -173,12 +250,14 @@ def test_tables_per_budget(two_budgets, tmp_path):
     # training over 900 < step <= 1000 (the rows at 1500 to 2000 left out): 175, 400, 600; 150, 250; 60, 25, 45.5
     assert cheetah[3] == ("| HalfCheetah-v4 | 1000 | 391.7 ± 173.6 (n=3): 175, 400, 600 † | "
                           "200.0 ± 50.0 (n=2): 150, 250 † | 43.5 ± 14.4 (n=3): 60.0, 25.0, 45.5 |")
-    footnote = "† the first 1000 steps of the longer runs: their rows of metrics.csv up to step 1000 (same flags and code as a run of 1000 steps"
+    footnote = ("† the first 1000 steps of the longer runs: their rows of metrics.csv up to step 1000 (same flags and "
+                "code as a run of 1000 steps")
     assert md.count(footnote) == 2 and "† the first 2000" not in md
     assert md.index(footnote) > md.index("## Final evaluation return, 1000 steps")
     # notes: the unfinished run, and the missing seed per budget
     for note in ("unfinished: mid__HalfCheetah-v4__ddpgpp__s2 at step 1500 of 2000",
-                 "missing: HalfCheetah-v4 ddpgpp seeds 10 (2000 steps)", "missing: HalfCheetah-v4 ddpgpp seeds 10 (1000 steps)"):
+                 "missing: HalfCheetah-v4 ddpgpp seeds 10 (2000 steps)",
+                 "missing: HalfCheetah-v4 ddpgpp seeds 10 (1000 steps)"):
         assert f"- {note}" in md and note in stdout
     assert sum(line.startswith("- ") for line in lines) == 3
     assert "77777" not in md and "88888" not in md
@@ -193,9 +272,11 @@ def test_wall_time(tmp_path):
               2: {500: 100, 900: 200, 950: 250, 1000: 300, 1500: 600, 1800: 900, 1900: 1000, 2000: 1200}}
     for seed, clock in clocks.items():
         table = [{**row, "time": clock[row["step"]]} for row in long_rows((1, [(1, 1), (1, 1)]), (2, [(1, 1), (1, 1)]))]
-        write_run(runs, f"mid__HalfCheetah-v4__td3__s{seed}", "td3", seed, table, exp="mid", env="HalfCheetah-v4", total=2000)
+        write_run(runs, f"mid__HalfCheetah-v4__td3__s{seed}", "td3", seed, table, exp="mid", env="HalfCheetah-v4",
+                  total=2000)
     write_run(runs, "mid__HalfCheetah-v4__ddpgpp__learning-rate-1e-3__s1", "ddpgpp", 1,
-              [{**row, "time": 6 * row["step"] / 100} for row in rows(1, [(1, 1), (1, 1)])], exp="mid", env="HalfCheetah-v4")
+              [{**row, "time": 6 * row["step"] / 100} for row in rows(1, [(1, 1), (1, 1)])], exp="mid",
+              env="HalfCheetah-v4")
     plot("--runs", runs, "--out", tmp_path / "results", "mid", block_matplotlib=True)
     lines = (tmp_path / "results" / "mid.md").read_text().splitlines()
     for budget in (2000, 1000):
@@ -205,6 +286,19 @@ def test_wall_time(tmp_path):
     # the 1000-step run: 60 s
     assert "| HalfCheetah-v4 | 2000 | 15.0 ± 5.0 (n=2): 10.0, 20.0 |" in cells
     assert "| HalfCheetah-v4 | 1000 | 4.0 ± 1.0 (n=2): 3.0, 5.0 † | 1.0 ± 0.0 (n=1): 1.0 |" in cells
+
+
+def test_png_panels(runs):
+    """The PNG's panels: quick's Hopper eval return, then the four propensity columns of its propensity run."""
+    spec = importlib.util.spec_from_file_location("plot_module", ROOT / "plot.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    quick = [r for r in module.load_runs(runs)[0] if r["exp"] == "quick"]
+    panels = module.panels_of(quick, module.table_sets(quick))
+    assert [(env, column) for env, _, column, _, _ in panels] == [("Hopper-v4", column) for column in (
+        "eval_return", "propensity_accuracy", "beta_mean", "beta_tilde_mean", "ess")]
+    assert len(panels[0][4]) == 4 and all([r["name"] for r in here] == ["quick__Hopper-v4__ddpgpp__propensity__s1"]
+                                          for *_, here in panels[1:])
 
 
 @pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None, reason="matplotlib is not installed")
