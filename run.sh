@@ -64,11 +64,13 @@ Options:
                      10 seeds in two processes): seeds 1-5, 6-10, ... of each env and method share a
                      process, locally and as one SLURM array task each
   --output-dir DIR   folder of the run folders (default runs)
-  --dry-run          print the commands (with --slurm: the sbatch script) and run nothing
+  --dry-run          print the commands (with --slurm: the sbatch script), each with its peak memory and
+                     the disk its checkpoints keep, and run nothing
   --slurm            submit the grid as one SLURM job array, one run per task, instead of running
                      it here; the script is kept as DIR/sbatch-EXPERIMENT-TIME.sh
   --partition P, --time T, --mem M, --account A
-                     passed to sbatch as #SBATCH lines (with --slurm)
+                     passed to sbatch as #SBATCH lines (with --slurm); without --mem, #SBATCH --mem is the
+                     largest task's peak memory plus 20 % and 1 GiB, and a --mem below that is refused
   --cpus-per-task N  CPUs of each array task, also its --threads (with --slurm; default 1)
   -h, --help         this text
   -- FLAGS           appended to every run's command (e.g. -- --device cuda --no-save-buffer)
@@ -88,6 +90,11 @@ checkpoint; run the same command again to go on.
 With --slurm each array task does the same skip/resume itself, then execs python; a task gets
 SIGTERM 300 s before its time limit (#SBATCH --signal=B:TERM@300) and checkpoints; a preempted
 task is requeued (#SBATCH --requeue) and resumes; after a time limit, submit again to go on.
+Before anything starts, the grid is sized as each file sizes its run (its buffer rows, networks,
+checkpoint pieces; README: Sizing a run): at most as many processes run at once as fit in 90 % of
+the free memory (said in one line when fewer than --jobs), and the disk of every process's checkpoints,
+finished ones included, must fit in 90 % of the free disk under --output-dir; -- --no-check-resources
+skips this, in run.sh and in the files.
 Tables and plots of finished or partial sweeps: python plot.py [--runs DIR] [EXPERIMENT ...].
 EOF
 }
@@ -158,13 +165,13 @@ parse_options() {
 # The grid: fills TEMPLATES (each process's run folder, {seed} for the seed), TOTALS, FIRSTS and COUNTS
 # (its seeds) and CMDS (its shell-quoted command, without the seed flags) for $EXPERIMENT
 # ---------------------------------------------------------------------------------------------
-TEMPLATES=() TOTALS=() FIRSTS=() COUNTS=() CMDS=()
 build_grid() {
   local threads=$CPUS cpus exp seeds steps rest env method algo flags name first total tenth eval_every quoted
   local paper_learning_starts paper_steps paper_learning_rate
   cpus=$(nproc 2>/dev/null || getconf _NPROCESSORS_ONLN)
   [[ -n $SLURM ]] || threads=$((cpus / JOBS > 0 ? cpus / JOBS : 1))
   local -a envs methods cmd method_flags
+  TEMPLATES=() TOTALS=() FIRSTS=() COUNTS=() CMDS=()
   while read -r exp seeds steps rest; do
     [[ $exp == "$EXPERIMENT" ]] || continue
     read -ra envs <<<"${ENV_ID:-${rest%%|*}}"
@@ -196,6 +203,94 @@ build_grid() {
       done
     done
   done <<<"$GRIDS"
+}
+
+# ---------------------------------------------------------------------------------------------
+# The plan: each process's peak memory on its device and the disk its checkpoints keep, as the files work
+# them out (needs), beside what is free; fills MEMS, DISKS, HELD (bytes its folders hold now), DEVICES and
+# FREE_HOST, FREE_GPU (-1: unreadable), FREE_DISK. Skipped (PLANNED empty) with -- --no-check-resources.
+# ---------------------------------------------------------------------------------------------
+MEMS=() DISKS=() HELD=() DEVICES=() FREE_HOST=-1 FREE_GPU=-1 FREE_DISK=-1 PLANNED=""
+plan() {
+  local i line
+  local -a lines=() out
+  [[ " ${EXTRA[*]} " == *" --no-check-resources "* ]] && return 0
+  for i in "${!TEMPLATES[@]}"; do
+    lines+=("${CMDS[i]} --seed ${FIRSTS[i]} --num-seeds ${COUNTS[i]} --run-name $(printf %q "${TEMPLATES[i]##*/}")")
+  done
+  mapfile -t out < <("$PY" - "$OUT" "${lines[@]}" <<'EOF'
+import importlib.util, shlex, shutil, sys, warnings
+from pathlib import Path
+import torch
+modules, dims, devices = {}, {}, set()
+for line in sys.argv[2:]:
+    _, file, *argv = shlex.split(line)
+    if file not in modules:
+        spec = importlib.util.spec_from_file_location(f"plan_{Path(file).stem}", file)
+        modules[file] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(modules[file])
+        warnings.simplefilter("ignore")  # (gymnasium sets its own filter on import)
+    m = modules[file]
+    try:
+        args = m.parse_args(argv)
+        if (file, args.env) not in dims:
+            env = m.make_env(args.env, 0)
+            dims[file, args.env] = env.observation_space.shape[0], env.action_space.shape[0], env.action_space
+    except SystemExit as error:
+        print("error", error.code.replace("\n", " "))
+        continue
+    obs_dim, act_dim, space = dims[file, args.env]
+    agent = m.make_agent(args, obs_dim, act_dim, space.low, space.high, [torch.Generator()] * args.num_seeds)
+    memory, disk = m.needs(args, agent, obs_dim, act_dim)
+    held = sum(f.stat().st_size for d in m.run_dirs(args, range(args.seed, args.seed + args.num_seeds))
+               for f in [*(d / "buffer").glob("*.npy"), d / "model.pt"] if f.is_file())
+    device = "cuda" if args.device.startswith("cuda") or args.device == "auto" and torch.cuda.is_available() else "cpu"
+    devices.add(device)
+    print(memory, disk, held, device)
+free = {d: min(m.free_memory(torch.device(d)).values(), default=-1) for d in devices}
+there = next(p for p in (Path(sys.argv[1]), *Path(sys.argv[1]).parents) if p.exists())
+print("free", free.get("cpu", -1), free.get("cuda", -1), shutil.disk_usage(there).free)
+EOF
+  )
+  for line in "${out[@]}"; do
+    read -ra line <<<"$line"
+    case ${line[0]} in
+      error) die "cannot plan the grid: ${line[*]:1}" ;;
+      free) FREE_HOST=${line[1]} FREE_GPU=${line[2]} FREE_DISK=${line[3]} ;;
+      *) MEMS+=("${line[0]}") DISKS+=("${line[1]}") HELD+=("${line[2]}") DEVICES+=("${line[3]}") ;;
+    esac
+  done
+  ((${#MEMS[@]} == ${#TEMPLATES[@]})) || die "cannot plan the grid (the planner printed ${#MEMS[@]} of ${#TEMPLATES[@]} processes)"
+  PLANNED=1
+}
+
+gb() { awk -v n="$1" 'BEGIN { printf "%.2f GB", n / 1e9 }'; }
+
+# fit_jobs: how many processes may run at once here (at most --jobs): each may need the grid's largest peak,
+# and all of them must fit in MARGIN (0.9) of the free memory of their device; the grid's disk, finished runs
+# included, in MARGIN of the free disk. Refuses in one line what cannot run at all; says so when fewer than --jobs.
+fit_jobs() {
+  local i device name free largest fits total=0 held=0
+  [[ -n $PLANNED ]] || return 0
+  for i in "${!DISKS[@]}"; do total=$((total + DISKS[i])) held=$((held + HELD[i])); done
+  ((total - held <= FREE_DISK * 9 / 10)) || die "the grid's checkpoints need $(gb $((total - held))) more disk (model.pt and \
+replay buffer chunks of ${#TEMPLATES[@]} processes, finished ones included), over 90 % of the $(gb "$FREE_DISK") free under \
+$OUT: use --output-dir on a larger disk, fewer --seeds, or -- --no-save-buffer"
+  for device in cpu cuda; do
+    largest=0
+    for i in "${!MEMS[@]}"; do [[ ${DEVICES[i]} == "$device" ]] && ((MEMS[i] > largest)) && largest=${MEMS[i]}; done
+    ((largest > 0)) || continue
+    [[ $device == cpu ]] && free=$FREE_HOST || free=$FREE_GPU
+    name=${device/cpu/memory} name=${name/cuda/GPU memory}
+    ((free >= 0)) || { echo "run.sh: cannot read the free $name here: the grid's is not checked"; continue; }
+    fits=$((free * 9 / 10 / largest))
+    ((fits > 0)) || die "a process of this grid needs $(gb "$largest") of $name at its peak, over 90 % of the \
+$(gb "$free") free: use fewer --seeds-per-process, or -- --buffer-size N"
+    if ((fits < JOBS)); then
+      echo "run.sh: running $fits processes at once, not $JOBS: each needs up to $(gb "$largest") of $name, $(gb "$free") free"
+      JOBS=$fits
+    fi
+  done
 }
 
 # ---------------------------------------------------------------------------------------------
@@ -267,8 +362,10 @@ print(*(torch.load(p, map_location="cpu", weights_only=False)["step"] for p in s
 # ---------------------------------------------------------------------------------------------
 print_grid() {
   local i cmd
+  (fit_jobs) || true  # (says what a run would refuse, and prints the grid all the same)
   for i in "${!TEMPLATES[@]}"; do
     eval "cmd=(${CMDS[i]})"
+    [[ -z $PLANNED ]] || echo "# peak memory $(gb "${MEMS[i]}") (${DEVICES[i]}), checkpoints $(gb "${DISKS[i]}") of disk"
     launch_pack "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}" "${cmd[@]}"
   done
 }
@@ -286,6 +383,8 @@ run_local() {
   local again="stopped: the runs checkpointed; run the same command again to go on"
   trap 'wait; echo "$again"; exit 130' INT                                 # the runs got Ctrl-C too
   trap 'kill -TERM "${pids[@]}" 2>/dev/null; wait; echo "$again"; exit 143' TERM
+  fit_jobs
+  build_grid  # (again: each process's --threads follows the number at once)
   for i in "${!TEMPLATES[@]}"; do
     seeds=$((seeds + COUNTS[i]))
     todo=$(unfinished "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}")
@@ -301,8 +400,24 @@ run_local() {
   ((failed == 0))
 }
 
+# slurm_mem: the #SBATCH --mem of the largest task, in MB: its host memory at its peak (the buffer, where it is
+# on the CPU; a requeued task resumes, and loads its buffer a piece at a time) plus 20 % and 1 GiB for the
+# Python process, torch and MuJoCo; a --mem given below that is refused
+slurm_mem() {
+  local i need=0 n unit given
+  for i in "${!MEMS[@]}"; do [[ ${DEVICES[i]} == cpu ]] && ((MEMS[i] > need)) && need=${MEMS[i]}; done
+  need=$((need * 12 / 10 / 2**20 + 1024))
+  [[ -n $MEM ]] || { echo "${need}M"; return; }
+  n=${MEM%[KkMmGgTt]} unit=${MEM#"$n"}
+  [[ $n =~ ^[0-9]+$ ]] || die "--mem takes a number of MB, or one with K, M, G or T (SLURM's form), got $MEM"
+  case ${unit^^} in K) given=$((n / 1024)) ;; ""|M) given=$n ;; G) given=$((n * 1024)) ;; T) given=$((n * 2**20)) ;; esac
+  ((given >= need)) || die "--mem $MEM is below the ${need} MB the largest task needs (its peak memory, plus 20 % and 1 GiB)"
+  echo "$MEM"
+}
+
 slurm_script() {
-  local i n=${#TEMPLATES[@]} option
+  local i n=${#TEMPLATES[@]} option mem=$MEM
+  [[ -z $PLANNED ]] || mem=$(slurm_mem)
   echo "#!/usr/bin/env bash"
   echo "# run.sh $EXPERIMENT: $n array tasks, one process of up to $PACK seeds each"
   echo "#SBATCH --job-name=ddpgpp-$EXPERIMENT"
@@ -311,7 +426,7 @@ slurm_script() {
   echo "#SBATCH --output=$OUT/slurm-%A_%a.out"
   echo "#SBATCH --signal=B:TERM@300"
   echo "#SBATCH --requeue"
-  for option in partition="$PARTITION" time="$TIME" mem="$MEM" account="$ACCOUNT"; do
+  for option in partition="$PARTITION" time="$TIME" mem="$mem" account="$ACCOUNT"; do
     [[ -z ${option#*=} ]] || echo "#SBATCH --$option"
   done
   echo "set -euo pipefail"
@@ -506,6 +621,7 @@ case ${1:-} in
 esac
 parse_options "$@"
 build_grid
+plan
 if [[ -n $SLURM && -n $DRY_RUN ]]; then slurm_script
 elif [[ -n $SLURM ]]; then submit_slurm
 elif [[ -n $DRY_RUN ]]; then print_grid
