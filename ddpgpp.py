@@ -539,7 +539,7 @@ START = int(time.time())  # in the default run names
 OPTIMIZERS = ("actor_opt", "critic_opt")
 MARGIN = 0.9  # a run may plan to take at most this share of the memory and of the disk that are free at its start
 PIECE = 2**26  # bytes of buffer rows that a checkpoint copies at a time as it saves or loads them
-CGROUP = Path("/sys/fs/cgroup")
+CGROUP, PROC = Path("/sys/fs/cgroup"), Path("/proc")  # where free_memory reads the limits (tests point them elsewhere)
 
 
 def run_dirs(args, seeds):
@@ -581,14 +581,14 @@ def needs(args, agent, obs_dim, act_dim):
 def free_memory(device):
     """Bytes this process may still allocate, by source: on CUDA the GPU's free memory; else the host's MemAvailable,
     the limit less the usage (less the inactive file cache, which the kernel reclaims) of its memory cgroup and of
-    each ancestor (v2, or v1), and SLURM's allocation less this process's resident size. Unreadable ones are left out."""
+    each ancestor (v2, or v1), and SLURM's allocation. Those that cannot be read are left out."""
     if device.type == "cuda":
         return {"GPU": torch.cuda.mem_get_info(device)[0]}
 
     def read(path, key=r"\A"):  # the number after `key` in a file, or None
         match = re.search(key + r"\s*(\d+)\s", Path(path).read_text() + " ", re.M) if Path(path).is_file() else None
         return int(match[1]) if match else None
-    kb, env, cgroups = read("/proc/meminfo", "MemAvailable:"), os.environ, Path("/proc/self/cgroup")
+    kb, env, cgroups = read(PROC / "meminfo", "MemAvailable:"), os.environ, PROC / "self" / "cgroup"
     free = {} if kb is None else {"host": 1024 * kb}
     for _, controllers, path in (line.split(":", 2) for line in (cgroups.read_text().splitlines() if cgroups.is_file() else [])):
         v1, own = "memory" in controllers.split(","), Path(path.lstrip("/"))
@@ -600,9 +600,7 @@ def free_memory(device):
                 spare = limit - usage + (read(folder / "memory.stat", "^" + names[2]) or 0)
                 free["cgroup"] = min(free.get("cgroup", spare), spare)
     slurm = int(env.get("SLURM_MEM_PER_NODE", 0)) or int(env.get("SLURM_MEM_PER_CPU", 0)) * int(env.get("SLURM_CPUS_ON_NODE", 1))
-    if slurm:
-        free["SLURM"] = slurm * 2**20 - 1024 * (read("/proc/self/status", "VmRSS:") or 0)
-    return free
+    return {**free, "SLURM": slurm * 2**20} if slurm else free
 
 
 def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
@@ -644,7 +642,8 @@ class Interval:
         """The critics' statistics, and the actor's (None where the actor was not updated)."""
         for i, s in enumerate(stats):
             if s is not None:
-                self.sums[i], self.counts[i] = s if self.sums[i] is None else self.sums[i] + s, self.counts[i] + 1
+                self.sums[i] = s.clone() if self.sums[i] is None else self.sums[i] + s  # (--cudagraphs reuses s)
+                self.counts[i] += 1
 
     def rows(self):
         """Each seed's means over the interval, then a new interval."""

@@ -17,7 +17,7 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 
 usage() {
   cat <<'EOF'
-usage: ./run.sh EXPERIMENT [options] [-- extra flags for every run]
+usage: ./run.sh EXPERIMENT [options] [-- extra flags for every run]      ./run.sh gpu-check [--budget S] [--out DIR]
        ./run.sh test [pytest args]      ./run.sh bench [--env E] [--rounds N] [--ks 'K ...'] [--cleanrl DIR] [-- FLAGS]
 
 Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
@@ -39,6 +39,10 @@ Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
               and --propensity at 300k: the first 300k steps of the 1M runs)
   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
   test        the test suite: python -m pytest -n 2 -q [pytest args]
+  gpu-check   the CUDA path in about 8 minutes on a GPU machine (tests/gpu_check.py; on a machine without
+              CUDA, its CPU half): train, SIGTERM, resume and --eval-only of each file at K=3, the stacked
+              update and no host sync on the device, the speed at K=1/8/32 eager, --compile and
+              --cudagraphs beside the CPU, and a grid of packed processes sharing the GPU
   bench       speed: seed-steps per second after learning starts of each file (and ddpgpp.py
               --propensity) at batch 100 and 256 on Hopper-v4 for K = 1 2 4 8 16 seeds in one
               process (median of 3 rounds, round-robin), the matmul FLOPs of a seed-step, the
@@ -247,7 +251,8 @@ for line in sys.argv[2:]:
     device = "cuda" if args.device.startswith("cuda") or args.device == "auto" and torch.cuda.is_available() else "cpu"
     devices.add(device)
     print(memory, disk, held, device)
-free = {d: min(m.free_memory(torch.device(d)).values(), default=-1) for d in devices}
+free = {d: min(m.free_memory(torch.device(d)).values(), default=-1) for d in devices
+        if d == "cpu" or torch.cuda.is_available()}  # (-1: unreadable; a run on a missing GPU refuses itself)
 there = next(p for p in (Path(sys.argv[1]), *Path(sys.argv[1]).parents) if p.exists())
 print("free", free.get("cpu", -1), free.get("cuda", -1), shutil.disk_usage(there).free)
 EOF
@@ -260,7 +265,7 @@ EOF
       *) MEMS+=("${line[0]}") DISKS+=("${line[1]}") HELD+=("${line[2]}") DEVICES+=("${line[3]}") ;;
     esac
   done
-  ((${#MEMS[@]} == ${#TEMPLATES[@]})) || die "cannot plan the grid (the planner printed ${#MEMS[@]} of ${#TEMPLATES[@]} processes)"
+  ((${#MEMS[@]} == ${#TEMPLATES[@]} && FREE_DISK >= 0)) || die "cannot plan the grid (its planner failed: see above)"
   PLANNED=1
 }
 
@@ -618,6 +623,7 @@ EOF
 case ${1:-} in
   test) shift; cd "$KIT"; exec "$PY" -m pytest -n 2 -q "$@" ;;
   bench) shift; bench "$@"; exit ;;
+  gpu-check) shift; cd "$KIT"; exec "$PY" tests/gpu_check.py "$@" ;;
 esac
 parse_options "$@"
 build_grid

@@ -1,0 +1,319 @@
+"""Sizing a run before it starts (memory, GPU memory, disk), holding its buffer, and writes that fail: each
+case ends in one line, at its start or at the failure, with nothing lost (on Pendulum-v1: 3 obs, 1 action)."""
+import collections
+import errno
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from algo_helpers import error_of, generators, kill_group, seconds
+from conftest import KIT_DIR
+from test_resilience import FAST, chunk_rows, rows, run, train
+
+OBS, ACT, ROW = 3, 1, 4 * (2 * 3 + 1 + 2)  # Pendulum's sizes, and the bytes of a buffer row (x, u, r, d, x')
+PARAMS = {1: 1217 + 1249, 2: 1217 + 2 * 1249}  # hidden 32: actor 3-32-32-1, each critic 4-32-32-1 (weights + biases)
+CRITICS = {"ddpg": 1, "td3": 2, "ddpgpp": 2}
+GB = 10**9
+
+
+def agent_of(module, argv):
+    args = module.parse_args([*FAST, *map(str, argv)])
+    return args, module.make_agent(args, OBS, ACT, np.array([-2.0]), np.array([2.0]), generators(args.num_seeds))
+
+
+@pytest.mark.parametrize("argv, rows_kept, extra_rows", [
+    (["--total-timesteps", 5000], 5000, 0),  # the ring holds every step: capped at the budget, never wraps
+    (["--total-timesteps", 5000, "--buffer-size", 2000, "--checkpoint-every", 1000], 2000, 2000),  # wraps
+    (["--total-timesteps", 5000, "--buffer-size", 2000], 2000, 4000),  # wraps, one checkpoint at the end
+    (["--total-timesteps", 5000, "--no-save-buffer"], 5000, None)])
+def test_needs_counts_the_capped_buffer_the_networks_and_the_checkpoints(algo, argv, rows_kept, extra_rows):
+    """Memory: 3 seeds' rows x 36 bytes, 3 x the parameters (gradients, two Adam moments) and one piece; disk:
+    8 x the parameters (model.pt's networks, targets and moments, twice) and the chunks, by hand."""
+    args, agent = agent_of(algo, [*argv, "--num-seeds", 3])
+    params = 4 * 3 * PARAMS[CRITICS[algo.ALGO]]
+    memory, disk = algo.needs(args, agent, OBS, ACT)
+    assert memory == 3 * rows_kept * ROW + 3 * params + 2**26
+    assert disk == 8 * params + (0 if extra_rows is None else 3 * (rows_kept + extra_rows) * ROW)
+
+
+def fake_machine(root, version, available_kb=8_000_000):
+    """A /proc and a cgroup tree whose tightest memory limit is 1.5 GB, on the process's parent cgroup: limit 3 GB,
+    usage 2 GB of which 0.5 GB inactive file cache (the process's own cgroup has no limit, the root is ignored)."""
+    proc, cgroup = root / "proc", root / "cgroup"
+    (proc / "self").mkdir(parents=True)
+    (proc / "meminfo").write_text(f"MemTotal: 99999999 kB\nMemAvailable:   {available_kb} kB\nCached: 5 kB\n")
+    own, parent = (cgroup / ("memory" if version == "v1" else "") / "kit" / "run").resolve(), None
+    parent = own.parent
+    own.mkdir(parents=True)
+    if version == "v1":
+        (proc / "self" / "cgroup").write_text("5:cpu,cpuacct:/kit/run\n4:memory:/kit/run\n0::/\n")
+        files = {own: (9223372036854771712, 10**9, "inactive_file 7\ntotal_inactive_file 0\n"),
+                 parent: (3 * GB, 2 * GB, "inactive_file 1\ntotal_inactive_file 500000000\n")}
+        for folder, (limit, usage, stat) in files.items():
+            (folder / "memory.limit_in_bytes").write_text(f"{limit}\n")
+            (folder / "memory.usage_in_bytes").write_text(f"{usage}\n")
+            (folder / "memory.stat").write_text(stat)
+    else:
+        (proc / "self" / "cgroup").write_text("0::/kit/run\n")
+        (cgroup / "cgroup.controllers").write_text("cpu memory\n")
+        files = {own: ("max", 10**9, "anon 5\ninactive_file 0\n"),
+                 parent: (3 * GB, 2 * GB, "active_file 9\ninactive_file 500000000\n")}
+        for folder, (limit, usage, stat) in files.items():
+            (folder / "memory.max").write_text(f"{limit}\n")
+            (folder / "memory.current").write_text(f"{usage}\n")
+            (folder / "memory.stat").write_text(stat)
+    return proc, cgroup
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_the_free_memory_is_the_lowest_of_the_host_and_every_cgroup_limit_above_the_process(
+        td3, tmp_path, monkeypatch, version):
+    proc, cgroup = fake_machine(tmp_path, version)
+    monkeypatch.setattr(td3, "PROC", proc)
+    monkeypatch.setattr(td3, "CGROUP", cgroup)
+    monkeypatch.delenv("SLURM_MEM_PER_NODE", raising=False)
+    monkeypatch.delenv("SLURM_MEM_PER_CPU", raising=False)
+    assert td3.free_memory(torch.device("cpu")) == {"host": 8_192_000_000, "cgroup": 1_500_000_000}
+    monkeypatch.setenv("SLURM_MEM_PER_CPU", "1000")
+    monkeypatch.setenv("SLURM_CPUS_ON_NODE", "3")
+    assert td3.free_memory(torch.device("cpu"))["SLURM"] == 3000 * 2**20
+    monkeypatch.setenv("SLURM_MEM_PER_NODE", "700")
+    assert td3.free_memory(torch.device("cpu"))["SLURM"] == 700 * 2**20
+    # A 1.45 GB buffer (40M rows of 36 bytes): over 0.9 of the cgroup's 1.5 GB, refused in one line, nothing made
+    monkeypatch.delenv("SLURM_MEM_PER_NODE")
+    monkeypatch.delenv("SLURM_MEM_PER_CPU")
+    argv = [*FAST, "--total-timesteps", "40000000", "--buffer-size", "40000000", "--output-dir", str(tmp_path / "runs"),
+            "--run-name", "r"]
+    message = error_of(td3, argv)
+    assert "\n" not in message and "the run needs 1.51 GB of memory at its peak" in message, message
+    assert "cgroup 1.50 GB" in message and "host 8.19 GB" in message and "--num-seeds" in message, message
+    assert not (tmp_path / "runs").exists()
+
+
+def test_without_a_readable_limit_the_run_says_so_and_goes_on(ddpg, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(ddpg, "PROC", tmp_path / "no-proc")
+    monkeypatch.setattr(ddpg, "CGROUP", tmp_path / "no-cgroup")
+    for name in ("SLURM_MEM_PER_NODE", "SLURM_MEM_PER_CPU"):
+        monkeypatch.delenv(name, raising=False)
+    run(ddpg, tmp_path, "r", "--total-timesteps", 400)
+    assert "cannot read the free memory of this machine" in capsys.readouterr().out
+    assert int(rows(tmp_path / "r" / "metrics.csv")[-1]["step"]) == 400
+
+
+def test_a_run_over_slurms_allocation_is_refused_and_the_override_lets_it_start(ddpgpp, tmp_path, monkeypatch):
+    monkeypatch.setenv("SLURM_MEM_PER_NODE", "1024")  # 1 GiB; the run's buffer alone is 1.8 GB
+    argv = ["--total-timesteps", 50_000_000, "--buffer-size", 50_000_000, "--output-dir", tmp_path, "--run-name", "r"]
+    message = error_of(ddpgpp, [str(a) for a in FAST + argv])
+    assert "the run needs 1.87 GB of memory" in message and "SLURM 1.07 GB" in message, message
+    assert not (tmp_path / "r").exists()
+    train(ddpgpp, *argv, "--no-check-resources", "--stop-after-step", 350)
+    assert int(rows(tmp_path / "r" / "metrics.csv")[-1]["step"]) == 350
+
+
+def test_the_gpu_memory_is_checked_on_cuda(td3, tmp_path, monkeypatch):
+    """Without a GPU: torch.cuda.mem_get_info faked to 100 MB free; a run of 144 MB of buffer rows on --device cuda
+    is refused before any allocation, naming the GPU's memory."""
+    monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device=None: (100 * 10**6, 80 * GB))
+    assert td3.free_memory(torch.device("cuda")) == {"GPU": 100 * 10**6}
+    args, agent = agent_of(td3, ["--total-timesteps", 4_000_000, "--buffer-size", 4_000_000, "--output-dir", tmp_path])
+    with pytest.raises(SystemExit) as refused:
+        td3.allocate_buffer(args, agent, [1], OBS, ACT, torch.device("cuda"))
+    assert "0.21 GB of GPU memory" in refused.value.code and "GPU 0.10 GB" in refused.value.code, refused.value.code
+
+
+def test_a_run_whose_checkpoints_do_not_fit_on_the_disk_is_refused(ddpg, tmp_path, monkeypatch):
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(ddpg.shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 10**6, 10**6))
+    message = error_of(ddpg, [*FAST, "--total-timesteps", "100000", "--stop-after-step", "300", "--output-dir",
+                              str(tmp_path), "--run-name", "r"])
+    assert "checkpoints need" in message and "0.00 GB free under" in message and "--no-save-buffer" in message, message
+    assert not (tmp_path / "r").exists()
+    train(ddpg, "--total-timesteps", 400, "--output-dir", tmp_path, "--run-name", "r", "--no-save-buffer")  # fits
+
+
+def uncapped(module, monkeypatch):
+    """Make the buffer as before its cap: --buffer-size rows whatever --total-timesteps."""
+    real = module.ReplayBuffer
+    monkeypatch.setattr(module, "ReplayBuffer", lambda seeds, capacity, *a, **k: real(seeds, 10**6, *a, **k))
+
+
+def test_the_capped_buffer_gives_the_metrics_of_the_uncapped_one(td3, tmp_path, monkeypatch):
+    run(td3, tmp_path, "capped", "--total-timesteps", 1000)
+    assert load_ckpt_buffer(tmp_path / "capped")["capacity"] == 1000
+    uncapped(td3, monkeypatch)
+    run(td3, tmp_path, "uncapped", "--total-timesteps", 1000)
+    assert load_ckpt_buffer(tmp_path / "uncapped")["capacity"] == 10**6
+    assert rows(tmp_path / "capped" / "metrics.csv") == rows(tmp_path / "uncapped" / "metrics.csv")
+    assert '"buffer_size": 1000000' in (tmp_path / "capped" / "config.json").read_text()  # as given
+
+
+def load_ckpt_buffer(folder):
+    return torch.load(folder / "model.pt", weights_only=False)["buffer"]
+
+
+def test_an_extended_run_keeps_its_chunks_and_continues_exactly(ddpgpp, tmp_path):
+    """1200 steps (a ring of 1200 rows), then extended to 1600 (1600 rows): the rows keep their numbering, the first
+    chunks are not written again, and the metrics are those of one 1600-step run."""
+    run(ddpgpp, tmp_path, "whole", "--total-timesteps", 1600, "--checkpoint-every", 400)
+    run(ddpgpp, tmp_path, "r", "--total-timesteps", 1200, "--checkpoint-every", 400)
+    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "r" / "buffer").iterdir()}
+    assert set(before) == {f"{a:012d}-{a + 400:012d}-of-1200.npy" for a in (0, 400, 800)}
+    train(ddpgpp, "--total-timesteps", 1600, "--resume", tmp_path / "r" / "model.pt", "--checkpoint-every", 400)
+    after = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "r" / "buffer").iterdir()}
+    assert before == {k: after[k] for k in before}, "a chunk was written again"
+    assert set(after) - set(before) == {"000000001200-000000001600-of-1600.npy"}
+    assert rows(tmp_path / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
+
+
+def test_a_checkpoint_written_before_the_cap_resumes_exactly(ddpg, tmp_path, monkeypatch):
+    run(ddpg, tmp_path, "whole", "--total-timesteps", 1400)
+    with monkeypatch.context() as m:
+        uncapped(ddpg, m)
+        run(ddpg, tmp_path, "r", "--total-timesteps", 1400, "--stop-after-step", 1000)
+    assert set(chunk_rows(tmp_path / "r")) == {"000000000000-000000001000-of-1000000.npy"}
+    train(ddpg, "--total-timesteps", 1400, "--resume", tmp_path / "r" / "model.pt")
+    assert rows(tmp_path / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
+
+
+def test_eval_only_holds_no_buffer_and_seeds_its_episodes_from_the_checkpoint(td3, tmp_path, monkeypatch):
+    train(td3, "--total-timesteps", 600, "--output-dir", tmp_path, "--run-name", "r", "--seed", 5)
+    logged = float(rows(tmp_path / "r" / "metrics.csv")[-1]["eval_return"])
+    monkeypatch.setattr(td3, "ReplayBuffer", None)  # --eval-only must not make one
+    evaluate = ["--eval-only", "--checkpoint", str(tmp_path / "r" / "model.pt")]
+    assert train(td3, *evaluate)["eval_return"] == pytest.approx(logged, abs=5e-3)  # (the csv's 6 digits)
+    other = train(td3, *evaluate, "--seed", 4)["eval_return"]  # seed 5's actor on seed 4's episodes
+    assert other != pytest.approx(logged, abs=5e-3)
+
+
+def full_disk(module, monkeypatch, window):
+    """Every file the module opens for writing fails with ENOSPC while window() is true (its reads go on)."""
+    def failing_open(path, mode="r", *args, **kwargs):
+        if window() and ("w" in mode or "a" in mode):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        return open(path, mode, *args, **kwargs)
+    monkeypatch.setattr(module, "open", failing_open, raising=False)  # found before the builtin
+
+
+def test_a_failed_checkpoint_then_a_good_one_then_a_resume_continue_exactly(ddpgpp, tmp_path, monkeypatch, capsys):
+    """The disk is full from the evaluation of step 400 to that of 800: the log rows of 400 and 600 and the
+    checkpoint of 400 fail, one line each, and the run goes on; the checkpoint at 800 takes the rows of both and
+    the log rows are written then; the resume from it ends as the uninterrupted run."""
+    run(ddpgpp, tmp_path, "whole", "--total-timesteps", 1200, "--checkpoint-every", 400)
+    real_evaluate, calls = ddpgpp.evaluate, {"n": 0}
+
+    def evaluate(*a, **k):
+        calls["n"] += 1
+        return real_evaluate(*a, **k)
+    monkeypatch.setattr(ddpgpp, "evaluate", evaluate)
+    full_disk(ddpgpp, monkeypatch, lambda: calls["n"] == 1)  # from the first evaluation (step 400) to the second
+    run(ddpgpp, tmp_path, "r", "--total-timesteps", 1200, "--checkpoint-every", 400, "--stop-after-step", 800)
+    out = capsys.readouterr().out
+    failures = [line for line in out.splitlines() if "cannot write" in line]
+    metrics = f"cannot write {tmp_path / 'r' / 'metrics.csv'} (No space left on device): its rows are tried again"
+    assert failures == [
+        f"step 400: {metrics} with the next",
+        f"step 400: cannot write {tmp_path / 'r' / 'buffer' / '000000000000-000000000400-of-1200.npy'} (No space "
+        "left on device): seed 1 has no checkpoint yet",
+        f"step 600: {metrics} with the next"], out
+    assert [c[:2] for c in load_ckpt_buffer(tmp_path / "r")["chunks"]] == [[0, 800]]
+    assert not list((tmp_path / "r").rglob("*.tmp"))
+    monkeypatch.undo()
+    train(ddpgpp, "--total-timesteps", 1200, "--resume", tmp_path / "r" / "model.pt", "--checkpoint-every", 400)
+    assert rows(tmp_path / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
+
+
+def test_a_final_checkpoint_that_cannot_be_written_ends_the_run_with_status_1(td3, tmp_path, monkeypatch, capsys):
+    real = td3.save_atomic
+
+    def save_atomic(state, path):  # model.pt of the last step cannot be written
+        if state["step"] == 800:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        real(state, path)
+    monkeypatch.setattr(td3, "save_atomic", save_atomic)
+    message = error_of(td3, [*FAST, "--total-timesteps", "800", "--checkpoint-every", "400", "--output-dir",
+                             str(tmp_path), "--run-name", "r"])
+    kept = f"seed 1 keeps its checkpoint of step 400, {tmp_path / 'r' / 'model.pt'}"
+    assert message == f"td3.py: error: the checkpoint of step 800 could not be written: {kept}"
+    assert [line for line in capsys.readouterr().out.splitlines() if "cannot write" in line] == [
+        f"step 800: cannot write {tmp_path / 'r' / 'model.pt'} (No space left on device): {kept}"]
+    assert torch.load(tmp_path / "r" / "model.pt", weights_only=False)["step"] == 400
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or sys.platform != "linux", reason="mounting a tmpfs needs root on Linux")
+def test_a_real_full_disk_is_said_in_one_line_and_nothing_is_lost(ddpg, tmp_path, monkeypatch, capsys):
+    """On a 4 MB tmpfs: a file fills it from the evaluation of step 400 to that of 800; the checkpoint of 400 fails
+    (and the log rows that need a new page), each in one line, no partial file is left; once freed, the run ends
+    as the uninterrupted one, its checkpoint whole."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        run(ddpg, tmp_path, "whole", "--total-timesteps", 1200, "--checkpoint-every", 400)
+        real_evaluate, calls = ddpg.evaluate, {"n": 0}
+
+        def evaluate(*a, **k):
+            calls["n"] += 1
+            if calls["n"] == 1:
+                with open(disk / "filler", "wb", buffering=0) as f:  # fill the disk to its last page
+                    while True:
+                        try:
+                            f.write(b"\0" * 4096)
+                        except OSError:
+                            break
+            if calls["n"] == 2:
+                (disk / "filler").unlink()
+            return real_evaluate(*a, **k)
+        monkeypatch.setattr(ddpg, "evaluate", evaluate)
+        run(ddpg, disk, "r", "--total-timesteps", 1200, "--checkpoint-every", 400, "--no-check-resources")
+        failures = [line for line in capsys.readouterr().out.splitlines() if "cannot write" in line]
+        assert failures and all("No space left on device" in line for line in failures), failures
+        assert not list((disk / "r").rglob("*.tmp"))
+        assert rows(disk / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
+        assert torch.load(disk / "r" / "model.pt", weights_only=False)["step"] == 1200
+    finally:
+        subprocess.run(["umount", str(disk)])
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="reads the child's open files in /proc")
+def test_runs_started_together_check_one_after_the_other(tmp_path):
+    """While the lock is held (as by a run sizing itself and writing its buffer), another run that reaches it waits
+    before it makes anything; once released, it starts."""
+    import fcntl
+    path = os.path.join(tempfile.gettempdir(), "ddpg-kit.lock")
+    lock = os.open(path, os.O_RDONLY | os.O_CREAT, 0o666)
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    child = subprocess.Popen([sys.executable, str(KIT_DIR / "ddpg.py"), *FAST, "--total-timesteps", "400",
+                              "--output-dir", str(tmp_path), "--run-name", "r"], start_new_session=True,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.time() + seconds(120)
+        while not any(os.path.realpath(fd) == os.path.realpath(path) for fd in Path(f"/proc/{child.pid}/fd").glob("*")):
+            assert child.poll() is None and time.time() < deadline, "the child never opened the lock"
+            time.sleep(0.1)
+        time.sleep(1)
+        assert child.poll() is None and not (tmp_path / "r").exists()  # waiting at the lock, nothing made
+        os.close(lock)
+        assert child.wait(timeout=seconds(120)) == 0, child.stdout.read()
+        assert (tmp_path / "r" / "model.pt").exists()
+    finally:
+        kill_group(child)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="reads the resident size in /proc")
+def test_a_held_buffer_has_its_pages_written_at_once(ddpg):
+    def resident():
+        return int(Path("/proc/self/status").read_text().split("VmRSS:")[1].split()[0]) * 1024
+    before = resident()
+    lazy = ddpg.ReplayBuffer(1, 5_000_000, OBS, ACT, "cpu")  # 180 MB, pages touched only as it fills
+    assert resident() - before < 20 * 10**6
+    held = ddpg.ReplayBuffer(1, 5_000_000, OBS, ACT, "cpu", hold=True)
+    assert resident() - before > 170 * 10**6
+    del lazy, held
