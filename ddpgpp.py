@@ -89,7 +89,7 @@ class Args:
     stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)", "[0, --total-timesteps]")
     checkpoint: str = flag("", "model.pt to load for --eval-only")
     eval_only: bool = flag(False, "evaluate --checkpoint and exit")
-    capture_video: bool = flag(False, "write a GIF of one deterministic episode at the end (needs MUJOCO_GL=egl or osmesa)")
+    capture_video: bool = flag(False, "write a GIF of one evaluation episode at the end (MuJoCo needs EGL or OSMesa)")
     tensorboard: bool = flag(False, "also log to tensorboard (needs tensorboard)")
     track: bool = flag(False, "also log to Weights & Biases (needs wandb)")
     wandb_project: str = flag("ddpgpp-kit", "Weights & Biases project for --track")
@@ -569,13 +569,13 @@ def check_paths(args, seeds):
 
 
 def needs(args, agent, obs_dim, act_dim):
-    """A run's peak in bytes: memory (every seed's buffer rows, the gradients and Adam moments still to come, a PIECE
-    of a checkpoint) and disk (model.pt twice as it is replaced; the ring's rows as buffer chunks, and once the ring
-    wraps, the rows of two checkpoints more)."""
+    """A run's peak in bytes: memory (the buffer rows, the gradients and Adam moments to come, a PIECE) and disk
+    (model.pt twice as it is replaced; the ring's rows in chunks, and two checkpoints' more once it wraps)."""
     rows, row = min(args.buffer_size, args.total_timesteps), 4 * (2 * obs_dim + act_dim + 2)
     params = 4 * sum(p.numel() for net in agent[:2] for p in net.parameters())  # every seed's actor and critics
     wraps = 2 * min(rows, args.checkpoint_every or rows) if args.total_timesteps > args.buffer_size else 0
-    return args.num_seeds * rows * row + 3 * params + PIECE, 8 * params + args.save_buffer * args.num_seeds * (rows + wraps) * row
+    chunks = args.save_buffer * args.num_seeds * (rows + wraps) * row
+    return args.num_seeds * rows * row + 3 * params + PIECE, 8 * params + chunks
 
 
 def free_memory(device):
@@ -590,24 +590,28 @@ def free_memory(device):
         return int(match[1]) if match else None
     kb, env, cgroups = read(PROC / "meminfo", "MemAvailable:"), os.environ, PROC / "self" / "cgroup"
     free = {} if kb is None else {"host": 1024 * kb}
-    for _, controllers, path in (line.split(":", 2) for line in (cgroups.read_text().splitlines() if cgroups.is_file() else [])):
+    for line in cgroups.read_text().splitlines() if cgroups.is_file() else []:
+        _, controllers, path = line.split(":", 2)
         v1, own = "memory" in controllers.split(","), Path(path.lstrip("/"))
         root = CGROUP / ("memory" if v1 else "" if (CGROUP / "cgroup.controllers").is_file() else "unified")
-        names = ("limit_in_bytes", "usage_in_bytes", "total_inactive_file") if v1 else ("max", "current", "inactive_file")
+        names = (("limit_in_bytes", "usage_in_bytes", "total_inactive_file") if v1
+                 else ("max", "current", "inactive_file"))
         for folder in (root / up for up in (own, *own.parents)) if v1 or not controllers else ():
             limit, usage = read(folder / f"memory.{names[0]}"), read(folder / f"memory.{names[1]}")
             if limit is not None and usage is not None and limit < 2**62:  # (v1 writes "no limit" as 2^63 - 4096)
                 spare = limit - usage + (read(folder / "memory.stat", "^" + names[2]) or 0)
                 free["cgroup"] = min(free.get("cgroup", spare), spare)
-    slurm = int(env.get("SLURM_MEM_PER_NODE", 0)) or int(env.get("SLURM_MEM_PER_CPU", 0)) * int(env.get("SLURM_CPUS_ON_NODE", 1))
-    return {**free, "SLURM": slurm * 2**20} if slurm else free
+    per_cpu = int(env.get("SLURM_MEM_PER_CPU", 0)) * int(env.get("SLURM_CPUS_ON_NODE", 1))
+    slurm = 2**20 * (int(env.get("SLURM_MEM_PER_NODE", 0)) or per_cpu)  # (MB)
+    return {**free, "SLURM": slurm} if slurm else free
 
 
 def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
-    """The replay buffer, of at most --total-timesteps rows (the ring cannot wrap before the last step). With
-    --check-resources, first refused in one line if its run's peak (needs) is over MARGIN of the free memory or disk,
-    then its pages written at once, under a lock, so that runs started at one moment check one after the other."""
-    (memory, disk), folders, gb = needs(args, agent, obs_dim, act_dim), run_dirs(args, seeds), lambda n: f"{n / 1e9:.2f} GB"
+    """The replay buffer, of at most --total-timesteps rows (the ring cannot wrap sooner). With --check-resources, a run
+    whose peak (needs) is over MARGIN of the free memory or disk is refused in one line; else the buffer's pages are
+    written at once, under a lock: runs started at one moment check one after the other."""
+    (memory, disk), folders = needs(args, agent, obs_dim, act_dim), run_dirs(args, seeds)
+    rows, gb = min(args.buffer_size, args.total_timesteps), lambda n: f"{n / 1e9:.2f} GB"
     with open(os.open(Path(tempfile.gettempdir()) / "ddpg-kit.lock", os.O_RDONLY | os.O_CREAT, 0o666)) as lock:
         if args.check_resources and os.name == "posix":
             import fcntl
@@ -617,23 +621,23 @@ def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
         if args.check_resources and not free:
             print(f"cannot read the free memory of this machine: the run's {gb(memory)} at its peak are not checked")
         if args.check_resources and free and memory > MARGIN * min(free.values()):
-            fail(f"the run needs {gb(memory)} of {'GPU ' * (device.type == 'cuda')}memory at its peak (replay buffers of "
-                 f"{len(seeds)} seeds x {min(args.buffer_size, args.total_timesteps)} rows, networks), over {MARGIN:.0%} "
-                 f"of what is free ({', '.join(f'{k} {gb(v)}' for k, v in free.items())}): use fewer --num-seeds or a "
-                 "smaller --buffer-size (or --no-check-resources)")
+            fail(f"the run needs {gb(memory)} of {'GPU ' * (device.type == 'cuda')}memory at its peak (replay buffers "
+                 f"of {len(seeds)} seeds x {rows} rows, networks), over {MARGIN:.0%} of what is free ("
+                 + ", ".join(f"{k} {gb(v)}" for k, v in free.items()) + "): use fewer --num-seeds or a smaller "
+                 "--buffer-size (or --no-check-resources)")
         if args.check_resources and disk > MARGIN * shutil.disk_usage(there).free:
-            fail(f"the run's checkpoints need {gb(disk)} more disk (model.pt, replay buffer chunks), over {MARGIN:.0%} of "
-                 f"the {gb(shutil.disk_usage(there).free)} free under {there}: use --no-save-buffer, a smaller "
-                 "--buffer-size or another --output-dir (or --no-check-resources)")
+            fail(f"the run's checkpoints need {gb(disk)} more disk (model.pt, replay buffer chunks), over "
+                 f"{MARGIN:.0%} of the {gb(shutil.disk_usage(there).free)} free under {there}: use --no-save-buffer, "
+                 "a smaller --buffer-size or another --output-dir (or --no-check-resources)")
         try:
-            return ReplayBuffer(len(seeds), min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device,
-                                hold=args.check_resources)
+            return ReplayBuffer(len(seeds), rows, obs_dim, act_dim, device, hold=args.check_resources)
         except (RuntimeError, MemoryError) as error:
             fail(f"cannot allocate the replay buffer: {error}")
 
 
 class Interval:
     """Each seed's update statistics, summed on the device and read once per row, and its finished episodes."""
+    NAMES = (("critic_loss", "q_mean"), ("actor_loss", "propensity_accuracy", "beta_mean", "beta_tilde_mean", "ess"))
 
     def __init__(self, seeds):
         self.seeds, self.sums, self.counts, self.episodes = seeds, [None, None], [0, 0], [[] for _ in range(seeds)]
@@ -647,12 +651,12 @@ class Interval:
 
     def rows(self):
         """Each seed's means over the interval, then a new interval."""
-        critic, actor = ((s / n).tolist() if n else None for s, n in zip(self.sums, self.counts))
-        rows = [dict(zip(("train_return", "train_length"), map(float, np.mean(e, 0))), train_episodes=len(e)) if e else {}
-                for e in self.episodes]
+        means = [(s / n).tolist() if n else [()] * self.seeds for s, n in zip(self.sums, self.counts)]
+        rows = [dict(zip(("train_return", "train_length"), map(float, np.mean(e, 0))), train_episodes=len(e)) if e
+                else {} for e in self.episodes]
         for k, row in enumerate(rows):
-            row.update(zip(("critic_loss", "q_mean"), critic[k]) if critic else ())
-            row.update(zip(("actor_loss", "propensity_accuracy", "beta_mean", "beta_tilde_mean", "ess"), actor[k]) if actor else ())
+            for names, values in zip(self.NAMES, means):
+                row.update(zip(names, values[k]))
         self.__init__(self.seeds)
         return rows
 
@@ -680,22 +684,22 @@ class StopOnSignal:
 class Runs:
     """The run folder of each seed: config.json, metrics.csv (and tensorboard / W&B), model.pt and the replay
     buffer's chunks beside it; which seeds still train (one whose numbers go non-finite ends alone, its folder
-    saying where, and the others go on); and the step of each seed's last whole checkpoint. A file that cannot be
-    written (a full disk, a removed folder) is said in one line, leaves no partial file, and is tried again with
-    the next checkpoint or row: the run goes on."""
+    saying where, and the others go on). A file that cannot be written (a full disk, a removed folder) is said in
+    one line, leaves no partial file, and is tried again with the next checkpoint or row: the run goes on."""
 
     def __init__(self, args, seeds, device, checkpoints):
         self.args, self.seeds, self.dirs = args, seeds, run_dirs(args, seeds)
         self.alive, self.ended, self.unwritten = [True] * len(seeds), [], [""] * len(seeds)
-        self.chunks = [ckpt["buffer"]["chunks"] if ckpt["buffer"] else [] for ckpt in checkpoints or [{"buffer": None}] * len(seeds)]
+        saved = [ckpt["buffer"] for ckpt in checkpoints] if checkpoints else [None] * len(seeds)
+        self.chunks = [b["chunks"] if b else [] for b in saved]
         start_step = checkpoints[0]["step"] if checkpoints else 0
         self.saved_rows, self.saved_step = [0] * len(seeds), [start_step if checkpoints else None] * len(seeds)
         for folder, seed in zip(self.dirs, seeds):
             config = run_config(args, device, seed)
             try:
                 folder.mkdir(parents=True, exist_ok=True)
-                if checkpoints:
-                    old = json.loads((folder / "config.json").read_text()) if (folder / "config.json").exists() else config
+                if checkpoints and (folder / "config.json").exists():
+                    old = json.loads((folder / "config.json").read_text())
                     config = {**old, "resumes": old.get("resumes", []) + [config]}
                 trim_metrics(folder / "metrics.csv", start_step if checkpoints else -1)
                 write_atomic(folder / "config.json", [json.dumps(config, indent=2).encode()])
@@ -760,21 +764,21 @@ class Runs:
 
     def save(self, step, updates, agent, buffer, rngs, envs, episode_ended):
         """model.pt of each training seed, atomically, with the buffer rows added since its last checkpoint in a new
-        chunk file beside it; chunks no checkpoint names any more are deleted after the rename. A seed whose files
-        cannot be written keeps its last checkpoint whole and tries again at the next."""
+        chunk file beside it; chunks no checkpoint names any more are deleted after the rename."""
         for k in self.training():
-            folder = self.dirs[k]
+            folder, env, with_buffer = self.dirs[k], envs[k], self.args.save_buffer
             try:
-                chunks = save_chunk(folder, buffer, k, self.chunks[k], self.saved_rows[k]) if self.args.save_buffer else []
-                save_atomic({"algo": ALGO, "env": self.args.env, "hidden_size": self.args.hidden_size, "seed": self.seeds[k],
-                             "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim, "step": step, "updates": updates,
-                             "episode_boundary": bool(episode_ended[k]), "args": dataclasses.asdict(self.args),
+                chunks = save_chunk(folder, buffer, k, self.chunks[k], self.saved_rows[k]) if with_buffer else []
+                save_atomic({"algo": ALGO, "env": self.args.env, "hidden_size": self.args.hidden_size,
+                             "seed": self.seeds[k], "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim, "step": step,
+                             "updates": updates, "episode_boundary": bool(episode_ended[k]),
+                             "args": dataclasses.asdict(self.args),
                              **{name: seed_slice(net.named_parameters(), k) for name, net in zip(NETWORKS, agent)},
                              **{name: optimizer_slice(opt, k) for name, opt in zip(OPTIMIZERS, agent[4:])},
-                             "rng": {"torch": rngs[k].get_state(), "env": envs[k].unwrapped.np_random.bit_generator.state,
-                                     "action_space": envs[k].action_space.np_random.bit_generator.state},
+                             "rng": {"torch": rngs[k].get_state(), "env": env.unwrapped.np_random.bit_generator.state,
+                                     "action_space": env.action_space.np_random.bit_generator.state},
                              "buffer": {"chunks": chunks, "added": buffer.added, "capacity": buffer.capacity}
-                             if self.args.save_buffer else None}, folder / "model.pt")
+                             if with_buffer else None}, folder / "model.pt")
             except OSError as error:
                 print(f"step {step}: cannot write {error.filename} ({error.strerror}): {self.kept(k)}", flush=True)
                 continue
@@ -868,8 +872,10 @@ def save_chunk(folder, buffer, k, chunks, saved_rows):
     first, last, width = max(saved_rows, buffer.added - buffer.capacity), buffer.added, buffer.data.shape[-1]
     chunks = [c for c in chunks if c[1] > last - buffer.capacity]  # the chunks still (partly) in the ring
     if last > first:
-        name, step, header = f"{first:012d}-{last:012d}-of-{buffer.capacity}.npy", max(1, PIECE // (4 * width)), io.BytesIO()
-        np.lib.format.write_array_header_1_0(header, {"descr": np.dtype("float32").str, "fortran_order": False, "shape": (last - first, width)})
+        name, step = f"{first:012d}-{last:012d}-of-{buffer.capacity}.npy", max(1, PIECE // (4 * width))
+        header = io.BytesIO()  # the .npy header, then the rows
+        np.lib.format.write_array_header_1_0(header, {"descr": np.dtype("float32").str, "fortran_order": False,
+                                                      "shape": (last - first, width)})
         pieces = (buffer.data[k, torch.arange(t, min(t + step, last)) % buffer.capacity].cpu().numpy()
                   for t in range(first, last, step))
         (folder / "buffer").mkdir(exist_ok=True)
@@ -879,10 +885,9 @@ def save_chunk(folder, buffer, k, chunks, saved_rows):
 
 
 def load_buffer(folders, buffer, saved):
-    """Each seed's transitions from the chunks its checkpoint names that were in its ring then, a PIECE at a time:
-    each back in row t % capacity where that numbering holds (the same capacity, or a ring that has not wrapped and
-    fits), else the newest that fit, oldest first from row 0. Returns whether the numbering held (else the next
-    checkpoint writes the rows anew)."""
+    """Each seed's transitions from the chunks its checkpoint names, a PIECE at a time: back in row t % capacity where
+    that numbering holds (the same capacity, or a ring that has not wrapped and fits), else the newest that fit from
+    row 0. Returns whether the numbering held (else the next checkpoint writes the rows anew)."""
     added, capacity, step = saved[0]["added"], saved[0]["capacity"], max(1, PIECE // (4 * buffer.data.shape[-1]))
     same = capacity == buffer.capacity or added <= min(capacity, buffer.capacity)
     oldest = added - min(added, capacity, buffer.capacity if not same else added)  # the first transition kept
@@ -932,7 +937,8 @@ def append(path, rows, step):
     except OSError as error:
         with contextlib.suppress(OSError):
             os.truncate(path, size)
-        print(f"step {step}: cannot write {path} ({error.strerror}): its rows are tried again with the next", flush=True)
+        print(f"step {step}: cannot write {path} ({error.strerror}): its rows are tried again with the next",
+              flush=True)
         return rows
 
 
@@ -978,16 +984,16 @@ def evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim):
     put_slice(agent.actor.named_parameters(), ckpt["actor"], 0)
     [(mean, std, success)] = evaluate(agent.actor, eval_envs, seeds, args.eval_episodes)
     print(f"eval return {mean:.2f} +- {std:.2f} over {args.eval_episodes} episodes"
-          + ("" if math.isnan(success) else f", success rate {success:.2f}") + f" (step {ckpt['step']}, seed {seeds[0]})")
+          + ("" if math.isnan(success) else f", success rate {success:.2f}")
+          + f" (step {ckpt['step']}, episodes of seed {seeds[0]})")
     if args.capture_video:
         record_video(agent.actor, args.env, seeds, [Path(args.checkpoint).parent])
     return {"eval_return": mean, "eval_std": std, "eval_success": success}
 
 
 def record_video(actor, env_id, seeds, folders):
-    """The first episode of an evaluation of each seed (seeded seed + 100, so its return is a logged one) as a GIF,
-    folder/videos/eval-seed<seed>.gif, at half the render's size and at most 25 frames a second (about 1-2 MB for
-    1000 steps of Hopper); says why not where it cannot."""
+    """The first episode of an evaluation of each seed (seeded seed + 100: its return is a logged one) as a GIF in
+    folder/videos, at half the render's size and about 20 frames a second; says why not where it cannot."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import imageio.v3 as iio
@@ -995,8 +1001,9 @@ def record_video(actor, env_id, seeds, folders):
         for env, seed, folder, (episode_return, *_) in zip(envs, seeds, folders, evaluate(actor, envs, seeds, 1)):
             fps, path = env.metadata.get("render_fps", 30), folder / "videos" / f"eval-seed{seed}.gif"
             path.parent.mkdir(exist_ok=True)
-            frames = np.stack(env.render()[::max(1, round(fps / 25))])[:, ::2, ::2]
-            iio.imwrite(path, frames, duration=1000 * max(1, round(fps / 25)) / fps, loop=0)
+            skip = max(1, round(fps / 20))
+            frames = np.stack(env.render()[::skip])[:, ::2, ::2]  # every skip-th frame, every 2nd pixel
+            iio.imwrite(path, frames, duration=1000 * skip / fps, loop=0)
             print(f"GIF of an episode of return {episode_return:.2f} written to {path}")
     except Exception as error:  # no EGL/OSMesa renderer on this machine
         print(f"no video: {type(error).__name__}: {error} (needs imageio and MUJOCO_GL=egl or osmesa)")
@@ -1019,11 +1026,13 @@ def run_config(args, device, seed):
                                 text=True, timeout=10).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         commit = None
-    installed = {(d.metadata["Name"] or "").lower(): d.version for d in importlib.metadata.distributions()}  # (no import)
+    # the versions from the installed packages' metadata, so that nothing more is imported
+    installed = {(d.metadata["Name"] or "").lower(): d.version for d in importlib.metadata.distributions()}
     return {"algo": ALGO, "args": {**dataclasses.asdict(args), "seed": seed, "group": [args.seed, args.num_seeds]},
             "argv": sys.argv, "device": str(device), "threads": torch.get_num_threads(),
             "file_sha256": hashlib.sha256(source.read_bytes()).hexdigest(), "git_commit": commit,
-            "python": sys.version.split()[0], **{p: installed.get(p) for p in ("torch", "gymnasium", "mujoco", "numpy")},
+            "python": sys.version.split()[0], "torch": installed.get("torch"), "gymnasium": installed.get("gymnasium"),
+            "mujoco": installed.get("mujoco"), "numpy": installed.get("numpy"),
             "started": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
