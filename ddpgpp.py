@@ -53,7 +53,8 @@ def flag(default, help, domain=None):
 @dataclass
 class Args:
     env: str = flag("Hopper-v4", "gymnasium env id with a bounded Box action space (also --env-id)")
-    seed: int = flag(1, "seed of the first run: its networks, random streams, envs and action spaces", "[0, inf)")
+    seed: int = flag(1, "seed of the first run: its networks, random streams, envs and action spaces (--eval-only: "
+                        "the checkpoint's unless given)", "[0, inf)")
     num_seeds: int = flag(1, "train seeds --seed .. --seed+K-1 in lockstep in one process, each its own run folder", "[1, inf)")
     total_timesteps: int = flag(1_000_000, "environment steps to train for", "[1, inf)")
     learning_starts: int = flag(1000, "steps of uniform random actions before the first update (burn-in)", "[0, --total-timesteps)")
@@ -76,8 +77,7 @@ class Args:
     log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
     device: str = flag("auto", "auto, cpu, cuda or cuda:N")
     threads: int = flag(0, "torch CPU threads (0: torch's default)", "[0, 1024]")
-    check_resources: bool = flag(True, "refuse a run whose peak memory or disk need is over 0.9 of what is free, "
-                                       "and hold its buffer's memory from the start")
+    check_resources: bool = flag(True, "refuse a run needing over 0.9 of free memory or disk; hold its buffer at once")
     torch_deterministic: bool = flag(False, "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
     output_dir: str = flag("runs", "folder that holds the run folders")
     run_name: str = flag("", "name of each run folder, {seed} filled in (default: env__algo__{seed}__time)")

@@ -237,13 +237,13 @@ for line in sys.argv[2:]:
     m = modules[file]
     try:
         args = m.parse_args(argv)
-        if (file, args.env) not in dims:
+        if args.env not in dims:
             env = m.make_env(args.env, 0)
-            dims[file, args.env] = env.observation_space.shape[0], env.action_space.shape[0], env.action_space
+            dims[args.env] = env.observation_space.shape[0], env.action_space.shape[0], env.action_space
     except SystemExit as error:
         print("error", error.code.replace("\n", " "))
         continue
-    obs_dim, act_dim, space = dims[file, args.env]
+    obs_dim, act_dim, space = dims[args.env]
     agent = m.make_agent(args, obs_dim, act_dim, space.low, space.high, [torch.Generator()] * args.num_seeds)
     memory, disk = m.needs(args, agent, obs_dim, act_dim)
     held = sum(f.stat().st_size for d in m.run_dirs(args, range(args.seed, args.seed + args.num_seeds))

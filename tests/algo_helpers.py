@@ -1,18 +1,48 @@
 """Shared helpers of the algorithm tests: short in-process runs of main(), stand-in networks
-whose outputs the tests control, and a tiny gymnasium env whose observations encode the step.
-Tensors of the algorithm carry a leading seed axis: (seeds, batch, ...)."""
+whose outputs the tests control, tiny gymnasium envs whose observations encode the step, and child
+processes under time limits that one setting scales. Tensors of the algorithm carry a leading seed axis:
+(seeds, batch, ...)."""
 import csv
+import os
+import signal
+import subprocess
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 import torch.nn as nn
 
+# The one setting of every time limit of the tests: each is its seconds on an idle 2-core machine times this
+TIMEOUT_SCALE = float(os.environ.get("KIT_TIMEOUT_SCALE", "1"))
 # A cheap Pendulum-v1 configuration; callers add the budget flags
 FAST = ["--env", "Pendulum-v1", "--hidden-size", "32", "--batch-size", "32", "--threads", "1"]
 # Twin critics where the algorithm says so
 N_CRITICS = {"ddpg": 1, "td3": 2, "ddpgpp": 2}
+# The README's Defaults table, per file (None: the file has no such flag), written from its sources: the DDPG++
+# paper's Appendix A (hidden size, batch, burn-in, exploration noise, Adam learning rate, policy noise and update
+# frequency: "N/A" for DDPG and DDPG++, that is every step and no target noise), TD3's code (noise clip 0.5,
+# gamma, tau, buffer, evaluation every 5000 steps over 10 episodes) and the README (the propensity's settings)
+PAPER_DEFAULTS = {
+    "hidden_size": {"ddpg": 256, "td3": 256, "ddpgpp": 256},
+    "batch_size": {"ddpg": 100, "td3": 100, "ddpgpp": 100},
+    "learning_starts": {"ddpg": 1000, "td3": 1000, "ddpgpp": 1000},
+    "exploration_noise": {"ddpg": 0.1, "td3": 0.1, "ddpgpp": 0.2},
+    "learning_rate": {"ddpg": 0.001, "td3": 0.001, "ddpgpp": 0.0003},
+    "policy_noise": {"ddpg": None, "td3": 0.2, "ddpgpp": 0.0},
+    "noise_clip": {"ddpg": None, "td3": 0.5, "ddpgpp": 0.5},
+    "policy_frequency": {"ddpg": 1, "td3": 2, "ddpgpp": 1},
+    "gamma": {"ddpg": 0.99, "td3": 0.99, "ddpgpp": 0.99},
+    "tau": {"ddpg": 0.005, "td3": 0.005, "ddpgpp": 0.005},
+    "buffer_size": {"ddpg": 1_000_000, "td3": 1_000_000, "ddpgpp": 1_000_000},
+    "eval_every": {"ddpg": 5000, "td3": 5000, "ddpgpp": 5000},
+    "eval_episodes": {"ddpg": 10, "td3": 10, "ddpgpp": 10},
+    "actor_min_q": {"ddpg": None, "td3": None, "ddpgpp": True},
+    "propensity": {"ddpg": None, "td3": None, "ddpgpp": False},
+    "propensity_l2": {"ddpg": None, "td3": None, "ddpgpp": 0.005},
+    "propensity_steps": {"ddpg": None, "td3": None, "ddpgpp": 4},
+}
 
 
 def run_main(module, out_dir, *argv, name="run"):
@@ -138,3 +168,64 @@ def register_tiny_env():
     if TINY_ENV not in gym.registry:
         gym.register(id=TINY_ENV, entry_point=TinyStepEnv, max_episode_steps=TINY_LIMIT)
     return TINY_ENV
+
+
+class TinySuccessEnv(TinyStepEnv):
+    """TinyStepEnv whose info has "success": true at the first step of every episode, and at its last step (t = 3
+    or t = 5) exactly when the episode was reset with an odd seed; so an episode succeeds by its last step when
+    its seed is odd."""
+
+    def reset(self, *, seed=None, options=None):
+        self.odd = seed is not None and seed % 2 == 1
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        last = self.t == (TINY_TERMINAL_AT if self.episode % 2 == 0 else TINY_LIMIT)
+        return obs, reward, terminated, truncated, {"success": self.t == 1 or (last and self.odd)}
+
+
+TINY_SUCCESS_ENV = "KitTinySuccess-v0"
+
+
+def register_tiny_success_env():
+    if TINY_SUCCESS_ENV not in gym.registry:
+        gym.register(id=TINY_SUCCESS_ENV, entry_point=TinySuccessEnv, max_episode_steps=TINY_LIMIT)
+    return TINY_SUCCESS_ENV
+
+
+# ---------------------------------------------------------------------------------------------
+# Child processes: every time limit is seconds(its idle-machine value); a child that runs past it is
+# killed with its whole process group, so that nothing it started outlives the test
+# ---------------------------------------------------------------------------------------------
+def seconds(idle):
+    """A time limit of `idle` seconds on an idle 2-core machine, scaled by KIT_TIMEOUT_SCALE."""
+    return idle * TIMEOUT_SCALE
+
+
+def kill_group(proc):
+    """SIGKILL the process group of a child started with start_new_session=True (gone already: nothing)."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def run_child(cmd, timeout, input=None, **kwargs):
+    """subprocess.run(cmd) with its output captured as text, in a process group of its own, under a limit of
+    seconds(timeout): past it the group is killed and the test fails with the output so far; on any other way
+    out (an interrupt) the group is killed too; and whatever the child left running when it exited."""
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE if input is not None else None, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True, **kwargs)
+    try:
+        out, err = proc.communicate(input, timeout=seconds(timeout))
+    except subprocess.TimeoutExpired:
+        kill_group(proc)
+        out, err = proc.communicate()
+        pytest.fail(f"{' '.join(map(str, cmd[:4]))} ... ran past its {seconds(timeout):.0f} s limit (KIT_TIMEOUT_SCALE="
+                    f"{TIMEOUT_SCALE:g}) and was killed\n--- stdout:\n{out[-3000:]}\n--- stderr:\n{err[-3000:]}")
+    finally:
+        kill_group(proc)
+        if proc.poll() is None:
+            proc.wait()
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)

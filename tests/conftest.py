@@ -1,7 +1,8 @@
 """Shared fixtures: the three algorithm files imported as modules.
 
 KIT_DIR (default: the repository root) names the folder they are imported from, so the mutation
-check can point the same tests at deliberately broken copies."""
+check can point the same tests at deliberately broken copies. KIT_TIMEOUT_SCALE (default 1) multiplies
+every time limit of the tests (algo_helpers.seconds), for a slow or busy machine."""
 import importlib.util
 import os
 import sys

@@ -1,15 +1,19 @@
-"""Each file implements the algorithm its name says: the target y, the actor's objective, the
-delays and Polyak steps of the training loop, the replay buffer and what the loop stores in it.
+"""Each file implements the algorithm its name says: the target y, the critics' regression, the actor's
+objective, the networks and their initialisation, the delays and Polyak steps of the training loop, its
+exploration, the evaluation, the replay buffer and what the loop stores in it.
 Batches carry a leading seed axis (two seeds here); the networks compute every seed's slice."""
 import copy
 import inspect
+import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from algo_helpers import (FAST, N_CRITICS, TINY_LIMIT, TINY_TERMINAL_AT, ClipActor, generators, linear_critic,
-                          load_ckpt, make_batch, noise_kwargs, register_tiny_env, run_main)
+from algo_helpers import (FAST, N_CRITICS, PAPER_DEFAULTS, TINY_ENV, TINY_LIMIT, TINY_SUCCESS_ENV, TINY_TERMINAL_AT,
+                          ClipActor, generators, linear_critic, load_ckpt, make_batch, noise_kwargs, read_metrics,
+                          register_tiny_env, register_tiny_success_env, run_main)
 
 OBS, ACT, GAMMA = 3, 2, 0.9
 LOW, HIGH = [-2.0, 0.0], [2.0, 1.0]  # asymmetric bounds, scale (2, 0.5)
@@ -58,7 +62,8 @@ def test_td3_target_noise_stays_within_the_clip_and_the_action_bounds(td3, polic
     actor, critic = ClipActor(LOW, HIGH), linear_critic(2, OBS, ACT)
     centre, low, high = (actor.low + actor.high) / 2, actor.low, actor.high
     where = torch.cat([centre.expand(n // 2, -1), high.expand(n // 4, -1), low.expand(n // 4, -1)])
-    batch = make_batch(td3, n, OBS, ACT)._replace(next_obs=torch.cat([where, torch.zeros(n, OBS - ACT)], 1).expand(2, -1, -1))
+    next_obs = torch.cat([where, torch.zeros(n, OBS - ACT)], 1).expand(2, -1, -1)
+    batch = make_batch(td3, n, OBS, ACT)._replace(next_obs=next_obs)
     td3.td_target(batch, actor, critic, GAMMA, policy_noise=policy_noise, noise_clip=clip, rngs=generators(2))
     smoothed, mu = critic.actions[-1], actor(batch.next_obs)
     noise = (smoothed - mu) / actor.scale
@@ -99,6 +104,40 @@ def test_terminal_transitions_do_not_bootstrap_and_the_others_do(algo):
     assert done.any() and (~done).any() and (q[~done].abs() > 1e-3).all()
     assert torch.equal(y[done], batch.rewards[done])
     assert torch.allclose(y[~done], bootstrap(batch, q)[~done], atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# Step 3: the critics regress y
+# ---------------------------------------------------------------------------------------------
+def sgd_agent(module, args):
+    """make_agent's networks of two seeds for OBS, ACT in [LOW, HIGH], with plain gradient steps of size 1 in place
+    of Adam: what a step changes is then minus the gradient the update computed."""
+    agent = module.make_agent(args, OBS, ACT, np.array(LOW), np.array(HIGH), generators(2))
+    return agent._replace(actor_opt=torch.optim.SGD(agent.actor.parameters(), lr=1.0),
+                          critic_opt=torch.optim.SGD(agent.critic.parameters(), lr=1.0))
+
+
+def test_every_critic_regresses_y_by_its_mean_squared_error(algo, monkeypatch):
+    """Step 3: each critic Q_i of each seed steps along the gradient of (1/|B|) sum_B (y - Q_i(x, u))^2 at the
+    buffer's (x, u), y held fixed: the update's step of the critics is the gradient of the sum of these losses
+    over the critics (TD3, DDPG++: Q2 is trained as Q1 is); the logged loss is that sum, mean Q the mean of Q
+    over the critics and the batch."""
+    args = algo.parse_args(["--hidden-size", "16"])
+    agent, n = sgd_agent(algo, args), 32
+    batch = make_batch(algo, n, OBS, ACT)
+    y = 5 * torch.randn(2, n, generator=torch.Generator().manual_seed(3))
+    monkeypatch.setattr(algo, "td_target", lambda *a, **k: y)
+    critic = copy.deepcopy(agent.critic)  # as it was before the step
+    critic_stats, actor_stats = algo.update(agent, batch, False, args, generators(2))
+    q = critic(batch.obs, batch.actions)
+    assert q.shape == (2, N_CRITICS[algo.ALGO], n) and actor_stats is None
+    losses = ((y[:, None] - q) ** 2).sum(-1) / n  # (seeds, critics)
+    grads = torch.autograd.grad(losses.sum(), list(critic.parameters()))
+    for before, after, grad in zip(critic.parameters(), agent.critic.parameters(), grads):
+        assert (grad.flatten(2).abs().amax(-1) > 0).all()  # every critic of every seed has something to learn
+        assert torch.allclose(before - after, grad, rtol=1e-4, atol=1e-6)
+    assert torch.allclose(critic_stats[:, 0], losses.sum(1).detach(), rtol=1e-5)
+    assert torch.allclose(critic_stats[:, 1], q.mean((1, 2)).detach(), rtol=1e-5, atol=1e-7)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -180,7 +219,8 @@ def test_critic_heads_are_independent_mlps_of_each_seed_and_first_selects_q1(alg
     assert q.shape == (seeds, n, 5)
     for k in range(seeds):
         for i in range(n):
-            h = mlp_of([w[k, i] for w in critic.weights], [b[k, i] for b in critic.biases], torch.cat([obs[k], action[k]], 1))
+            h = mlp_of([w[k, i] for w in critic.weights], [b[k, i] for b in critic.biases],
+                       torch.cat([obs[k], action[k]], 1))
             assert torch.allclose(q[k, i], h[:, 0], atol=1e-6)
     assert critic(obs, action, first=1).shape == (seeds, 1, 5)
     assert torch.allclose(critic(obs, action, first=1), q[:, :1])
@@ -204,6 +244,145 @@ def test_actor_maps_into_the_action_bounds(algo):
     assert (action >= actor.low).all() and (action <= actor.high).all()
 
 
+def test_the_targets_start_as_copies_and_adam_steps_at_the_learning_rate(algo):
+    """Algorithm 1's initialisation: the targets equal the actor and the critics but are copies of their own,
+    outside autograd; two hidden layers of --hidden-size, the file's number of critics; one Adam over the actor's
+    parameters and one over the critics', each at --learning-rate."""
+    args = algo.parse_args(["--hidden-size", "16", "--learning-rate", "0.0123"])
+    agent, n = algo.make_agent(args, OBS, ACT, np.array(LOW), np.array(HIGH), generators(2)), N_CRITICS[algo.ALGO]
+    for online, target in ((agent.actor, agent.actor_target), (agent.critic, agent.critic_target)):
+        for p, t in zip(online.parameters(), target.parameters(), strict=True):
+            assert torch.equal(p, t) and p.data_ptr() != t.data_ptr() and p.requires_grad and not t.requires_grad
+    assert [tuple(w.shape) for w in agent.actor.weights] == [(2, OBS, 16), (2, 16, 16), (2, 16, ACT)]
+    assert [tuple(w.shape) for w in agent.critic.weights] == [(2, n, OBS + ACT, 16), (2, n, 16, 16), (2, n, 16, 1)]
+    for optimizer, net in ((agent.actor_opt, agent.actor), (agent.critic_opt, agent.critic)):
+        assert isinstance(optimizer, torch.optim.Adam) and [g["lr"] for g in optimizer.param_groups] == [0.0123]
+        assert [id(p) for g in optimizer.param_groups for p in g["params"]] == [id(p) for p in net.parameters()]
+
+
+def test_adam_steps_at_the_papers_learning_rate_by_default(algo):
+    """Without --learning-rate both Adams step at Appendix A's rate: 1e-3 (DDPG, TD3), 3e-4 (DDPG++)."""
+    agent = algo.make_agent(algo.parse_args([]), OBS, ACT, np.array(LOW), np.array(HIGH), generators(1))
+    rate = PAPER_DEFAULTS["learning_rate"][algo.ALGO]
+    assert [g["lr"] for opt in (agent.actor_opt, agent.critic_opt) for g in opt.param_groups] == [rate, rate]
+
+
+# ---------------------------------------------------------------------------------------------
+# Exploration: Gaussian noise in units of half the action range, clipped; uniform burn-in
+# ---------------------------------------------------------------------------------------------
+def test_exploration_noise_is_gaussian_in_units_of_half_the_action_range_and_clipped(algo):
+    """act(mu, x, noise, rngs) = clip(mu(x) + N(0, (noise (high - low) / 2)^2), low, high), each seed's draw from its
+    own generator; noise 0 is mu(x) itself. mu(x) = x's first entries here, for n seeds: half of them at the box's
+    centre (never clipped), a quarter at its upper corner (half of the draws clipped), a quarter at its lower."""
+    n, noise = 4000, 0.1
+    low, high = torch.tensor(LOW), torch.tensor(HIGH)
+    half_range = (high - low) / 2  # (2, 0.5): asymmetric, so that a wrong unit shows
+    where = torch.cat([((low + high) / 2).expand(n // 2, -1), high.expand(n // 4, -1), low.expand(n // 4, -1)])
+    obs, actor = torch.cat([where, torch.zeros(n, OBS - ACT)], 1).numpy(), ClipActor(LOW, HIGH)
+    assert np.array_equal(algo.act(actor, obs), where.numpy())
+    actions = torch.as_tensor(algo.act(actor, obs, noise, generators(n)))
+    assert (actions >= low).all() and (actions <= high).all()
+    deviation = (actions - where) / half_range
+    at_centre, at_high, at_low = deviation[:n // 2], deviation[n // 2:3 * n // 4], deviation[3 * n // 4:]
+    assert torch.allclose(at_centre.std(0), torch.full((ACT,), noise), rtol=0.05)
+    assert at_centre.mean(0).abs().max() < 0.01
+    for corner, sign in ((at_high, 1), (at_low, -1)):  # clipped to the bound, not redrawn or squashed
+        assert (sign * corner <= 0).all() and 0.4 < float((corner == 0).float().mean()) < 0.6
+        assert torch.allclose((sign * corner).clamp(max=0).pow(2).mean(0).sqrt(), torch.full((ACT,), noise / 2 ** 0.5),
+                              rtol=0.1)
+    alone = algo.act(actor, obs[n // 2:n // 2 + 1], noise, generators(1, first=n // 2))
+    assert np.array_equal(alone[0], actions[n // 2].numpy())  # seed k's draw is its generator's, whatever the others
+
+
+def test_the_loop_explores_uniformly_for_learning_starts_steps_then_with_the_files_noise(algo, tmp_path, monkeypatch):
+    """Steps 1..--learning-starts: uniform random actions over the action box (Kolmogorov-Smirnov distance to
+    U[-2, 2] on Pendulum below its 1 % critical value), without asking the actor, and no update; every later step
+    acts with act(mu, x, --exploration-noise) at the file's default (Appendix A: 0.1, 0.1, 0.2), stores that
+    action, and makes one update."""
+    starts, total = 1000, 1050
+    added, noisy, updated = [], [], []
+    real_add, real_act, real_update = algo.ReplayBuffer.add, algo.act, algo.update
+
+    def add(self, obs, action, *rest):
+        added.append(np.array(action, copy=True))
+        real_add(self, obs, action, *rest)
+
+    def act(actor, obs, noise=0.0, rngs=None):
+        action = real_act(actor, obs, noise, rngs)
+        if noise:  # (the evaluation acts too, without noise)
+            noisy.append((len(added) + 1, noise, action.copy()))
+        return action
+
+    monkeypatch.setattr(algo.ReplayBuffer, "add", add)
+    monkeypatch.setattr(algo, "act", act)
+    monkeypatch.setattr(algo, "update", lambda *a, **k: (updated.append(len(added)), real_update(*a, **k))[1])
+    run_main(algo, tmp_path, *FAST, "--total-timesteps", str(total), "--learning-starts", str(starts),
+             "--eval-every", str(total), "--eval-episodes", "1", "--no-save-model")
+    burn_in = np.sort(np.concatenate(added[:starts])[:, 0])
+    cdf = (burn_in + 2) / 4
+    steps = np.arange(1, starts + 1) / starts
+    assert max(np.abs(steps - cdf).max(), np.abs(steps - 1 / starts - cdf).max()) < 1.63 / starts ** 0.5
+    assert [step for step, _, _ in noisy] == list(range(starts + 1, total + 1))
+    assert {noise for _, noise, _ in noisy} == {PAPER_DEFAULTS["exploration_noise"][algo.ALGO]}
+    assert all(np.array_equal(added[step - 1], action) for step, _, action in noisy)
+    assert updated == list(range(starts + 1, total + 1))
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation: noiseless episodes, episode i seeded seed + 100 + i, the success rate from info
+# ---------------------------------------------------------------------------------------------
+class Recorder(gym.Wrapper):
+    """An env that records the seed of each reset, and each action with the observation it was taken at."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.seeds, self.steps = [], []
+
+    def reset(self, *, seed=None, options=None):
+        self.seeds.append(seed)
+        self.obs, info = self.env.reset(seed=seed, options=options)
+        return self.obs, info
+
+    def step(self, action):
+        self.steps.append((self.obs.copy(), np.array(action, copy=True)))
+        self.obs, *rest = self.env.step(action)
+        return (self.obs, *rest)
+
+
+def test_evaluation_is_noiseless_and_seeds_episode_i_with_seed_plus_100_plus_i(algo):
+    """evaluate(mu, envs, seeds, 3): seed s's env is reset with s + 100, s + 101, s + 102 for its three episodes and
+    given the noiseless mu(x) at every step; it returns each seed's mean and (population) std of the returns and
+    nan for a success rate where info has none. By hand on the tiny env: episode e returns 1 + 2 + 3 = 6 (even e,
+    terminated at t = 3) or 1 + ... + 5 = 15 (odd e, truncated at t = 5): 6, 15, 6, mean 9, std sqrt(18)."""
+    register_tiny_env()
+    envs, actor = [Recorder(gym.make(TINY_ENV)) for _ in range(2)], ClipActor([-1.0], [1.0])
+    results = algo.evaluate(actor, envs, [7, 30], 3)
+    assert [env.seeds for env in envs] == [[107, 108, 109], [130, 131, 132]]
+    for env, (mean, std, success) in zip(envs, results):
+        assert len(env.steps) == 3 + 5 + 3
+        assert all(np.array_equal(action, np.clip(obs[:1], -1, 1)) for obs, action in env.steps)
+        assert mean == 9 and std == pytest.approx(math.sqrt(18)) and math.isnan(success)
+
+
+@pytest.mark.parametrize("episodes, rate", [(3, 2 / 3), (4, 1 / 2)], ids=["3-episodes", "4-episodes"])
+def test_evaluation_success_rate_is_the_share_of_episodes_whose_last_step_succeeds(algo, episodes, rate):
+    """The success rate where info has "success": the share of episodes whose last step has it, not any step. On
+    the tiny success env (every first step has it, the last step where the episode's seed is odd), seed 1's
+    episodes, seeded 101, 102, 103, 104: 2 of the first 3 succeed, 2 of 4."""
+    register_tiny_success_env()
+    [(_, _, success)] = algo.evaluate(ClipActor([-1.0], [1.0]), [gym.make(TINY_SUCCESS_ENV)], [1], episodes)
+    assert success == pytest.approx(rate)
+
+
+def test_the_runs_evaluations_log_the_success_rate(algo, tmp_path):
+    """metrics.csv's eval_success holds the evaluation's success rate: on the tiny success env, seed 1's 3
+    evaluation episodes (seeded 101, 102, 103) give 2 / 3."""
+    _, run_dir = run_main(algo, tmp_path, "--env", register_tiny_success_env(), "--total-timesteps", "20",
+                          "--learning-starts", "10", "--batch-size", "4", "--hidden-size", "8", "--eval-every", "20",
+                          "--eval-episodes", "3", "--threads", "1", "--no-save-model")
+    assert float(read_metrics(run_dir / "metrics.csv")[-1]["eval_success"]) == pytest.approx(2 / 3, rel=1e-5)
+
+
 # ---------------------------------------------------------------------------------------------
 # The training loop's calls, traced through main()
 # ---------------------------------------------------------------------------------------------
@@ -221,6 +400,7 @@ def traced(request, tmp_path_factory):
     module = request.getfixturevalue(name)
     calls = {"td_target": [], "actor_loss": []}
     originals = {key: getattr(module, key) for key in calls}
+    make_agent = module.make_agent
 
     def wrap(key):
         def wrapper(*a, **k):
@@ -234,13 +414,16 @@ def traced(request, tmp_path_factory):
                 record["again"] = originals[key](*a, **k)
                 for g, state in zip(rngs, states):
                     g.set_state(state)
+            else:  # the online actor's action at these states, now, and the update's minibatch
+                record.update(mu=calls["agent"].actor(record["obs"]).detach(), batch=calls["td_target"][-1]["batch"])
             calls[key].append(record)
             return out
         return wrapper
 
     with pytest.MonkeyPatch.context() as mp:
-        for key in calls:
+        for key in list(calls):
             mp.setattr(module, key, wrap(key))
+        mp.setattr(module, "make_agent", lambda *a, **k: calls.setdefault("agent", make_agent(*a, **k)))
         _, run_dir = run_main(module, tmp_path_factory.mktemp(request.param), *FAST, *extra, "--total-timesteps", "100",
                               "--learning-starts", "96", "--eval-every", "100", "--eval-episodes", "1")
     assert len(calls["td_target"]) == 4 and calls["actor_loss"]
@@ -251,7 +434,8 @@ def test_main_target_uses_the_target_networks(traced):
     """main's target always comes from the same actor and critic, the run's target networks: at the end
     they hold the checkpoint's actor_target and critic_target, not its online networks."""
     _, _, calls, ckpt = traced
-    for key, target, online in (("actor_target", "actor_target", "actor"), ("critic_target", "critic_target", "critic")):
+    for key, target, online in (("actor_target", "actor_target", "actor"),
+                                ("critic_target", "critic_target", "critic")):
         nets = {id(c[key]): c[key] for c in calls["td_target"]}
         assert len(nets) == 1
         state = {name: p[0] for name, p in next(iter(nets.values())).named_parameters()}  # the one seed's slice
@@ -277,19 +461,22 @@ def test_main_target_is_noisy_only_in_td3(traced):
 
 
 def test_main_actor_objective_follows_the_flags(traced):
-    """DDPG++'s actor objective takes min(Q1, Q2) unless --no-actor-min-q and beta~ with --propensity:
-    a batch of weights in [0, 1], min-max normalised, without gradient."""
+    """Each actor step of main takes actor_loss at the minibatch's states x, at the online actor's mu(x) (with its
+    gradient), against the online critics; DDPG++'s with min(Q1, Q2) unless --no-actor-min-q, and beta~ with
+    --propensity (a batch of weights in [0, 1], min-max normalised, without gradient), else none."""
     module, extra, calls, _ = traced
-    if module.ALGO != "ddpgpp":
-        assert all(set(c) == {"obs", "action", "critic", "out"} for c in calls["actor_loss"])
-        return
     for call in calls["actor_loss"]:
+        assert torch.equal(call["obs"], call["batch"].obs)
+        assert call["action"].requires_grad and torch.equal(call["action"].detach(), call["mu"])
+        assert call["critic"] is calls["agent"].critic
+        if module.ALGO != "ddpgpp":
+            continue
         assert call["min_q"] is ("--no-actor-min-q" not in extra)
         beta = call["beta_tilde"]
         if "--propensity" not in extra:
             assert beta is None
             continue
-        assert beta.shape == call["obs"].shape[:2] and not beta.requires_grad
+        assert beta is not None and beta.shape == call["obs"].shape[:2] and not beta.requires_grad
         assert (beta.min(-1).values == 0).all() and (beta.max(-1).values == 1).all()
 
 
@@ -298,7 +485,8 @@ def test_main_actor_objective_follows_the_flags(traced):
 # ---------------------------------------------------------------------------------------------
 LEARNING_STARTS, UPDATES, TAU = 40, 6, 0.25
 DELAYS = {"ddpg": ("ddpg", [], 1), "td3": ("td3", [], 2), "ddpgpp": ("ddpgpp", [], 1),
-          "ddpgpp-propensity": ("ddpgpp", ["--propensity"], 1), "td3-frequency-3": ("td3", ["--policy-frequency", "3"], 3)}
+          "ddpgpp-propensity": ("ddpgpp", ["--propensity"], 1),
+          "td3-frequency-3": ("td3", ["--policy-frequency", "3"], 3)}
 NETS = ("actor", "critic", "actor_target", "critic_target")
 
 
@@ -321,7 +509,8 @@ def delayed(request, tmp_path_factory):
         run_main(module, tmp_path_factory.mktemp(request.param), *FAST, *extra, "--total-timesteps", "1000",
                  "--learning-starts", str(LEARNING_STARTS), "--stop-after-step", str(LEARNING_STARTS + UPDATES),
                  "--checkpoint-every", "1", "--eval-every", "1000", "--tau", str(TAU), "--learning-rate", "0.01")
-    assert sorted(saved) == list(range(UPDATES + 1)) and [saved[k]["updates"] for k in saved] == list(range(UPDATES + 1))
+    assert sorted(saved) == list(range(UPDATES + 1))
+    assert [saved[k]["updates"] for k in saved] == list(range(UPDATES + 1))
     return saved, frequency
 
 

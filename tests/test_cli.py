@@ -1,20 +1,29 @@
-"""The command line of each file: --help, the files a run writes, --eval-only, one-line errors for
-bad input, a copy of the file running alone, and CPU determinism."""
+"""The command line of each file: --help, the defaults, the files a run writes, --eval-only, one-line
+errors for bad input, a copy of the file running alone on the standard library, numpy, torch and gymnasium,
+and CPU determinism."""
+import ast
 import dataclasses
 import hashlib
+import importlib.metadata
 import importlib.util
 import json
 import math
 import os
+import re
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 
-from algo_helpers import FAST, error_of, load_ckpt, read_metrics, run_main
+from algo_helpers import FAST, PAPER_DEFAULTS, error_of, load_ckpt, read_metrics, run_child, run_main
+from conftest import ALGOS, KIT_DIR, ROOT, load
+
+# The flags of each file, read once at collection, so that no case is generated for a flag a file lacks
+FIELDS = {name: {f.name: f for f in dataclasses.fields(load(name).Args)} for name in ALGOS}
 
 # The columns of metrics.csv, as documented
 COLUMNS = ["step", "time", "sps", "train_return", "train_length", "train_episodes", "eval_return", "eval_std",
@@ -37,26 +46,50 @@ def short_run(tmp_path_factory):
     return get
 
 
-def assert_one_line_error(module, message, *words):
-    """A one-line '<file>.py: error: ...' message (SystemExit with a string: exit status 1) naming each word."""
+def assert_one_line_error(module, message, *words, paths=()):
+    """A one-line '<file>.py: error: ...' message (SystemExit with a string: exit status 1) naming each word outside
+    the given paths (a temporary folder's name must not be what matches)."""
     assert isinstance(message, str), f"exit code {message!r}, not an error message"
     assert message.startswith(f"{module.ALGO}.py: error: ") and "\n" not in message.strip(), message
+    rest = message
+    for path in paths:
+        rest = rest.replace(str(path), "<path>")
     for word in words:
-        assert word in message, (word, message)
+        assert word in rest, (word, rest)
 
 
-def test_help_lists_every_flag(algo, capsys):
-    """--help exits 0 and documents every field of Args as a flag (booleans with their --no- form)."""
+def test_help_lists_every_flag_with_its_help_default_and_domain(algo, capsys, monkeypatch):
+    """--help exits 0 and gives every field of Args as a flag (a boolean with its --no- form too), each with its
+    whole help text, its domain where it has one, and its default."""
+    monkeypatch.setenv("COLUMNS", "1000")  # one line per flag
     with pytest.raises(SystemExit) as exit:
         algo.main(["--help"])
     assert exit.value.code == 0
-    out = capsys.readouterr().out
+    entries = []  # each option's lines joined: its names, then its help (on the same line or the next)
+    for line in capsys.readouterr().out.splitlines():
+        if line.startswith("  -"):
+            entries.append(line)
+        elif entries and line.startswith("   "):
+            entries[-1] += line
+    entries = [" ".join(entry.split()) for entry in entries]
     for f in dataclasses.fields(algo.Args):
         flag = "--" + f.name.replace("_", "-")
-        assert flag in out, flag
-        if f.type is bool:
-            assert "--no-" + f.name.replace("_", "-") in out
-        assert f.metadata["help"].split()[0] in out
+        names = f"{flag}, --no-{flag[2:]}" if f.type is bool else f"{flag} {f.name.upper()}"
+        [entry] = [entry for entry in entries if entry.startswith(names + " ") or entry.startswith(names + ",")]
+        domain = f" (in {f.metadata['domain']})" if f.metadata["domain"] else ""
+        assert entry.endswith(" ".join(f"{f.metadata['help']}{domain} (default: {f.default})".split())), entry
+
+
+def test_defaults_are_the_papers(algo):
+    """Every default of the README's Defaults table, as the command line gives it, is the one its source gives
+    for this file (algo_helpers.PAPER_DEFAULTS: Appendix A's exploration noise 0.1 / 0.1 / 0.2 and learning
+    rate 1e-3 / 1e-3 / 3e-4 among them); a flag the table marks absent from a file is none of its flags."""
+    args = algo.parse_args([])
+    for flag, value in ((flag, values[algo.ALGO]) for flag, values in PAPER_DEFAULTS.items()):
+        if value is None:
+            assert not hasattr(args, flag), flag
+        else:
+            assert type(getattr(args, flag)) is type(value) and getattr(args, flag) == value, flag
 
 
 def test_short_run_writes_config_metrics_and_model(algo, short_run):
@@ -71,16 +104,25 @@ def test_short_run_writes_config_metrics_and_model(algo, short_run):
     rows = read_metrics(run_dir / "metrics.csv")
     assert [int(r["step"]) for r in rows] == list(range(100, STEPS + 1, 100))
     assert rows[-1]["eval_return"] and rows[-1]["critic_loss"] and rows[-1]["actor_loss"]
+    assert rows[-1]["eval_success"] == ""  # Pendulum's info has no "success"
+    for key, module in (("torch", torch), ("gymnasium", gym), ("numpy", np)):  # the running versions
+        assert config[key] in (module.__version__, importlib.metadata.version(key)), key
+    assert config["python"] == sys.version.split()[0]
+    commit = run_child(["git", "-C", str(Path(algo.__file__).parent), "rev-parse", "HEAD"], 30).stdout.strip() or None
+    # (None where the file is not in a git checkout)
+    assert config["git_commit"] == commit
     assert float(rows[-1]["eval_return"]) == pytest.approx(result["eval_return"], rel=1e-5)
     ckpt = load_ckpt(run_dir / "model.pt")
     assert {"actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"} <= set(ckpt)
-    assert (ckpt["algo"], ckpt["env"], ckpt["step"], ckpt["updates"]) == (algo.ALGO, "Pendulum-v1", STEPS, STEPS - STARTS)
+    assert (ckpt["algo"], ckpt["env"], ckpt["step"]) == (algo.ALGO, "Pendulum-v1", STEPS)
+    assert ckpt["updates"] == STEPS - STARTS
 
 
 def test_eval_only_reproduces_the_final_eval_return(algo, short_run):
     """--eval-only --checkpoint model.pt gives exactly the run's final deterministic eval return."""
     result, run_dir = short_run(algo)
-    again = algo.main([*FAST, "--eval-only", "--checkpoint", str(run_dir / "model.pt"), "--eval-episodes", str(EPISODES)])
+    again = algo.main([*FAST, "--eval-only", "--checkpoint", str(run_dir / "model.pt"),
+                       "--eval-episodes", str(EPISODES)])
     assert again["eval_return"] == result["eval_return"]
 
 
@@ -93,9 +135,10 @@ DOMAINS = {
     "seed": "[0, inf)", "num_seeds": "[1, inf)", "total_timesteps": "[1, inf)",
     "learning_starts": "[0, --total-timesteps)", "batch_size": "[1, --buffer-size]", "buffer_size": "[1, inf)",
     "learning_rate": "(0, inf)", "gamma": "[0, 1)", "tau": "(0, 1]", "hidden_size": "[1, inf)",
-    "exploration_noise": "[0, inf)", "policy_frequency": "[1, inf)", "policy_noise": "[0, inf)", "noise_clip": "[0, inf)",
-    "propensity_l2": "(0, inf)", "propensity_steps": "[1, inf)", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)",
-    "log_every": "[1, inf)", "threads": "[0, 1024]", "checkpoint_every": "[0, inf)", "stop_after_step": "[0, --total-timesteps]",
+    "exploration_noise": "[0, inf)", "policy_frequency": "[1, inf)", "policy_noise": "[0, inf)",
+    "noise_clip": "[0, inf)", "propensity_l2": "(0, inf)", "propensity_steps": "[1, inf)", "eval_every": "[1, inf)",
+    "eval_episodes": "[1, inf)", "log_every": "[1, inf)", "threads": "[0, 1024]", "checkpoint_every": "[0, inf)",
+    "stop_after_step": "[0, --total-timesteps]",
 }
 # Flags any value of which is valid (free text), and the booleans (only a malformed flag is bad)
 ANY_VALUE = {"exp_name", "wandb_project"}
@@ -111,7 +154,8 @@ def tiny(tmp_path):
 def outside(domain, kind, base):
     """Values just outside an interval like "[0, 1)" (ends: numbers, inf, or flags of the base run): below
     the low end or at it if excluded, above the high end or at it if excluded, and for floats nan and inf."""
-    low, high = (float(base[end[2:].replace("-", "_")] if end.startswith("--") else end) for end in domain[1:-1].split(", "))
+    low, high = (float(base[end[2:].replace("-", "_")] if end.startswith("--") else end)
+                 for end in domain[1:-1].split(", "))
     values = [low if domain[0] == "(" else low - (1 if kind is int else 0.5)]
     if math.isfinite(high):
         values.append(high if domain[-1] == ")" else high + (1 if kind is int else 0.5))
@@ -125,10 +169,10 @@ TINY_BASE = {"total_timesteps": 2, "buffer_size": 1_000_000}
 
 def domain_cases():
     for flag_name, domain in DOMAINS.items():
-        kind = float if any(c in domain for c in "(") or flag_name in ("gamma", "tau", "exploration_noise", "policy_noise",
-                                                                           "noise_clip", "learning_rate", "propensity_l2") else int
+        kind = next(FIELDS[name][flag_name].type for name in ALGOS if flag_name in FIELDS[name])  # int or float
+        flag = "--" + flag_name.replace("_", "-")
         for value in outside(domain, kind, TINY_BASE):
-            yield f"{flag_name}={value}", flag_name, ["--" + flag_name.replace("_", "-"), value], ["--" + flag_name.replace("_", "-"), "must be in"]
+            yield f"{flag_name}={value}", flag_name, [flag, value], [flag, "must be in"]
 
 
 def write_corrupt(tmp_path):
@@ -154,7 +198,8 @@ OTHER_CASES = [  # case, the flag it is about, flags (callables get tmp_path), w
     ("run-name-path", "run_name", ["--run-name", "a/b"], ["--run-name", "without /"]),
     ("run-name-dots", "run_name", ["--run-name", ".."], ["--run-name"]),
     ("output-dir-file", "output_dir", ["--output-dir", write_file], ["a-file", "is a file"]),
-    ("output-dir-below-file", "output_dir", ["--output-dir", lambda t: write_file(t) + "/runs"], ["a-file", "is a file"]),
+    ("output-dir-below-file", "output_dir", ["--output-dir", lambda t: write_file(t) + "/runs"],
+     ["a-file", "is a file"]),
     ("resume-missing", "resume", ["--resume", "/nonexistent/model.pt"], ["/nonexistent/model.pt", "does not exist"]),
     ("resume-folder", "resume", ["--resume", lambda t: str(t)], ["is not a file"]),
     ("resume-corrupt", "resume", ["--resume", write_corrupt], ["cannot read checkpoint", "corrupt.pt"]),
@@ -162,23 +207,32 @@ OTHER_CASES = [  # case, the flag it is about, flags (callables get tmp_path), w
      ["--eval-only", "--resume"]),
     ("resume-seeds-without-template", "resume", ["--resume", write_corrupt, "--num-seeds", "2"], ["{seed}"]),
     ("checkpoint-without-eval-only", "checkpoint", ["--checkpoint", write_corrupt], ["--checkpoint", "--eval-only"]),
-    ("checkpoint-missing", "checkpoint", ["--eval-only", "--checkpoint", "/nonexistent/model.pt"], ["/nonexistent/model.pt"]),
+    ("checkpoint-missing", "checkpoint", ["--eval-only", "--checkpoint", "/nonexistent/model.pt"],
+     ["/nonexistent/model.pt"]),
     ("checkpoint-corrupt", "checkpoint", ["--eval-only", "--checkpoint", write_corrupt], ["cannot read checkpoint"]),
     ("eval-only-without-checkpoint", "eval_only", ["--eval-only"], ["--eval-only", "--checkpoint"]),
-    ("eval-only-several-seeds", "eval_only", ["--eval-only", "--checkpoint", write_corrupt, "--num-seeds", "2"], ["--num-seeds 1"]),
+    ("eval-only-several-seeds", "eval_only", ["--eval-only", "--checkpoint", write_corrupt, "--num-seeds", "2"],
+     ["--num-seeds 1"]),
     ("cudagraphs-without-compile", "cudagraphs", ["--cudagraphs"], ["--cudagraphs", "--compile"]),
     ("tensorboard-missing", "tensorboard", ["--tensorboard"], ["tensorboard", "pip install"]),
     ("track-missing", "track", ["--track"], ["wandb", "pip install"]),
-    ("capture-video-missing", "capture_video", ["--capture-video"], ["moviepy", "pip install"]),
+    ("capture-video-missing", "capture_video", ["--capture-video"], ["--capture-video", "pip install"]),
 ]
-PACKAGES = {"tensorboard": "tensorboard", "track": "wandb", "capture_video": "moviepy"}
+# The optional packages of these flags, hidden from the file in their cases (the video's writer: either)
+PACKAGES = {"tensorboard": {"tensorboard"}, "track": {"wandb"}, "capture_video": {"moviepy", "imageio"}}
 CASES = {case: (flag_name, flags, words) for case, flag_name, flags, words in [*domain_cases(), *OTHER_CASES]}
+
+
+def per_file(cases, flags_of):
+    """pytest params (file, case) for each file that has every flag the case is about; none for the others."""
+    return [pytest.param(name, case, id=f"{name}-{case}") for name in ALGOS for case, value in cases.items()
+            if set(flags_of(value)) <= set(FIELDS[name])]
 
 
 def test_every_numeric_flag_declares_the_specified_domain(algo):
     """The domains in Args are the specified ones (the cases below are built from the specification)."""
     declared = {f.name: f.metadata["domain"] for f in dataclasses.fields(algo.Args) if f.metadata["domain"]}
-    assert declared == {name: d for name, d in DOMAINS.items() if name in {f.name for f in dataclasses.fields(algo.Args)}}
+    assert declared == {name: d for name, d in DOMAINS.items() if name in FIELDS[algo.ALGO]}
 
 
 def test_every_flag_has_a_bad_input_case_or_takes_any_value(algo):
@@ -199,28 +253,29 @@ def assert_refused_before_anything(module, argv, tmp_path, *words):
     assert not (tmp_path / "out").exists(), "a run folder was made before the refusal"
 
 
-@pytest.mark.parametrize("case", list(CASES))
-def test_bad_input_gives_a_one_line_error_before_anything_is_made(algo, case, tmp_path):
-    flag_name, flags, words = CASES[case]
-    if flag_name not in {f.name for f in dataclasses.fields(algo.Args)}:
-        pytest.skip(f"{algo.ALGO}.py has no --{flag_name.replace('_', '-')}")
-    if flag_name in PACKAGES and importlib.util.find_spec(PACKAGES[flag_name]) is not None:
-        pytest.skip(f"{PACKAGES[flag_name]} is installed here")
-    assert_refused_before_anything(algo, tiny(tmp_path) + resolve(flags, tmp_path), tmp_path, *words)
+@pytest.mark.parametrize("name, case", per_file(CASES, lambda case: [case[0]]))
+def test_bad_input_gives_a_one_line_error_before_anything_is_made(name, case, request, tmp_path, monkeypatch):
+    module, (flag_name, flags, words) = request.getfixturevalue(name), CASES[case]
+    if flag_name in PACKAGES:  # as where the package is not installed
+        find_spec, hidden = importlib.util.find_spec, PACKAGES[flag_name]
+        monkeypatch.setattr(importlib.util, "find_spec",
+                            lambda package, *a: None if package in hidden else find_spec(package, *a))
+    assert_refused_before_anything(module, tiny(tmp_path) + resolve(flags, tmp_path), tmp_path, *words)
 
 
-NUMERIC = [f.name for f in dataclasses.fields(__import__("conftest").load("ddpgpp").Args) if f.type in (int, float)]
+# Each file's numeric flags given text, and two booleans given a value
+MALFORMED = {f"--{flag.replace('_', '-')}": flag for name in ALGOS for flag, f in FIELDS[name].items()
+             if f.type in (int, float) or flag in ("propensity", "save_model")}
 
 
-@pytest.mark.parametrize("flag_name", NUMERIC + ["propensity", "save_model"])
-def test_a_malformed_flag_gives_one_line_with_a_short_usage(algo, flag_name, tmp_path):
+@pytest.mark.parametrize("name, flag", per_file(MALFORMED, lambda flag_name: [flag_name]))
+def test_a_malformed_flag_gives_one_line_with_a_short_usage(name, flag, request, tmp_path):
     """A number flag given text, or a boolean flag given a value: one line with a short usage, not argparse's
     whole usage block."""
-    if flag_name not in {f.name for f in dataclasses.fields(algo.Args)}:
-        pytest.skip(f"{algo.ALGO}.py has no --{flag_name.replace('_', '-')}")
-    flag = "--" + flag_name.replace("_", "-")
-    bad = [flag, "abc"] if flag_name in NUMERIC else [f"{flag}=yes"]
-    assert_refused_before_anything(algo, tiny(tmp_path) + bad, tmp_path, flag, f"usage: {algo.ALGO}.py [flags]; see --help")
+    module = request.getfixturevalue(name)
+    bad = [f"{flag}=yes"] if FIELDS[name][MALFORMED[flag]].type is bool else [flag, "abc"]
+    assert_refused_before_anything(module, tiny(tmp_path) + bad, tmp_path, flag,
+                                   f"usage: {name}.py [flags]; see --help")
 
 
 def test_unknown_flags_and_free_text_flags(algo, tmp_path):
@@ -231,12 +286,13 @@ def test_unknown_flags_and_free_text_flags(algo, tmp_path):
 @pytest.mark.parametrize("flags, words", [(["--learning-rate", "abc"], ["--learning-rate", "usage:"]),
                                           (["--tau", "-1"], ["--tau", "(0, 1]"]),
                                           (["--output-dir", "FILE"], ["is a file"]),
-                                          (["--eval-only", "--checkpoint", "/nonexistent/model.pt"], ["does not exist"])],
+                                          (["--eval-only", "--checkpoint", "/nonexistent/model.pt"],
+                                           ["does not exist"])],
                          ids=["malformed", "domain", "path", "checkpoint"])
 def test_a_refusal_is_one_line_on_stderr_and_exit_status_1(algo, flags, words, tmp_path):
     """In a real process: exit status 1, exactly one line on stderr, no traceback, nothing made."""
     flags = [write_file(tmp_path) if f == "FILE" else f for f in flags]
-    proc = subprocess.run([sys.executable, algo.__file__, *tiny(tmp_path), *flags], capture_output=True, text=True, timeout=120)
+    proc = run_child([sys.executable, algo.__file__, *tiny(tmp_path), *flags], 120)
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"{algo.ALGO}.py: error: "), proc.stderr
@@ -244,17 +300,64 @@ def test_a_refusal_is_one_line_on_stderr_and_exit_status_1(algo, flags, words, t
     assert not (tmp_path / "out").exists()
 
 
-def test_tiny_valid_run_is_accepted(algo, tmp_path):
-    """The base of the bad-input cases is itself valid (so each case fails for its own flag), with the
-    interval ends --tau 1, --gamma 0, --learning-starts 0, --stop-after-step = total and --threads 0 allowed."""
-    result = algo.main(tiny(tmp_path) + ["--tau", "1", "--gamma", "0", "--learning-starts", "0", "--stop-after-step", "2",
-                                         "--threads", "0"])
-    assert result["step"] == 2
+# The ends of the numeric domains that carry meaning, written from what each flag does (not from Args, nor
+# from DOMAINS above): a value past an end is refused naming its flag, and the values at or near the ends
+# that still make sense are accepted, in two valid runs on the tiny base (with it: the base is valid, so each
+# bad-input case above fails for its own flag)
+MEANINGFUL_ENDS = {  # case: (flags, the flag the refusal names, why it cannot work)
+    "gamma-1": (["--gamma", "1"], "--gamma", "the discounted return converges only for gamma < 1"),
+    "tau-0": (["--tau", "0"], "--tau", "Polyak steps of tau = 0 never move the targets"),
+    "tau-above-1": (["--tau", "1.01"], "--tau", "tau > 1 moves the targets past the online networks"),
+    "learning-rate-0": (["--learning-rate", "0"], "--learning-rate", "Adam with step size 0 never moves"),
+    "batch-above-buffer": (["--buffer-size", "4", "--batch-size", "5"], "--batch-size", "more than the buffer holds"),
+    "learning-starts-at-total": (["--learning-starts", "2"], "--learning-starts", "no update would ever be made"),
+    "stop-past-total": (["--stop-after-step", "3"], "--stop-after-step", "the run ends at its total (2) first"),
+    "negative-exploration-noise": (["--exploration-noise", "-0.1"], "--exploration-noise", "a std is not negative"),
+    "negative-policy-noise": (["--policy-noise", "-0.1"], "--policy-noise", "a std is not negative"),
+    "negative-noise-clip": (["--noise-clip", "-0.1"], "--noise-clip", "a clip's bound is not negative"),
+    "policy-frequency-0": (["--policy-frequency", "0"], "--policy-frequency", "every 0th update is no update"),
+    "negative-seed": (["--seed", "-1"], "--seed", "numpy and gymnasium take seeds from 0"),
+    "no-seeds": (["--num-seeds", "0"], "--num-seeds", "nothing to train"),
+    "no-eval-episodes": (["--eval-episodes", "0"], "--eval-episodes", "an evaluation of no episode has no return"),
+    "negative-threads": (["--threads", "-1"], "--threads", "0 is torch's default, below it nothing"),
+    "propensity-l2-0": (["--propensity-l2", "0"], "--propensity-l2", "separable actions have no unpenalised fit"),
+    "propensity-steps-0": (["--propensity-steps", "0"], "--propensity-steps", "no Newton step is no fit"),
+}
+ACCEPTED_ENDS = {  # case: flags (each a value at a meaningful end, or just inside an open one), appended to tiny
+    "closed-ends": ["--gamma", "0", "--tau", "1", "--exploration-noise", "0", "--policy-noise", "0",
+                    "--noise-clip", "0", "--seed", "0", "--threads", "0", "--buffer-size", "4", "--batch-size", "4",
+                    "--learning-starts", "1", "--stop-after-step", "2", "--checkpoint-every", "0",
+                    "--policy-frequency", "1"],
+    "open-ends": ["--gamma", "0.999", "--tau", "1e-6", "--learning-rate", "1e-9", "--learning-starts", "0",
+                  "--propensity", "--propensity-l2", "1e-9", "--propensity-steps", "1"],
+}
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")
-def test_cuda_without_cuda_is_refused(algo, tmp_path):
-    """--device cuda on a machine without CUDA is a one-line error, not a traceback."""
+def flags_in(flags):
+    return [flag[2:].replace("-", "_") for flag in flags if flag.startswith("--")]
+
+
+@pytest.mark.parametrize("name, case", per_file(MEANINGFUL_ENDS, lambda case: flags_in(case[0])))
+def test_a_value_past_a_meaningful_end_is_refused(name, case, request, tmp_path):
+    flags, flag, why = MEANINGFUL_ENDS[case]
+    module = request.getfixturevalue(name)
+    assert_refused_before_anything(module, tiny(tmp_path) + flags, tmp_path, flag, "must be in")
+
+
+@pytest.mark.parametrize("name, case", [pytest.param(name, case, id=f"{name}-{case}") for name in ALGOS
+                                        for case in ACCEPTED_ENDS])
+def test_the_values_at_the_meaningful_ends_are_accepted(name, case, request, tmp_path):
+    """The tiny base with every value of the case (those of flags the file lacks left out) runs to its end."""
+    module, flags, kept = request.getfixturevalue(name), ACCEPTED_ENDS[case], []
+    for i, flag in enumerate(flags):  # each flag with its value, if any, where the file has the flag
+        if flag.startswith("--") and flag[2:].replace("-", "_") in FIELDS[name]:
+            kept += [flag] + ([flags[i + 1]] if i + 1 < len(flags) and not flags[i + 1].startswith("--") else [])
+    assert module.main(tiny(tmp_path) + kept)["step"] == 2
+
+
+def test_cuda_without_cuda_is_refused(algo, tmp_path, monkeypatch):
+    """--device cuda where CUDA is not available is a one-line error, not a traceback."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert_refused_before_anything(algo, tiny(tmp_path) + ["--device", "cuda"], tmp_path, "--device cuda", "CUDA")
 
 
@@ -266,18 +369,20 @@ def foreign(algo, ddpg, td3):
 def test_checkpoint_of_another_algorithm_is_refused(algo, ddpg, td3, short_run):
     """--eval-only with another algorithm's checkpoint is refused with one line naming both algorithms."""
     other = foreign(algo, ddpg, td3)
-    argv = [*SHORT, "--eval-only", "--checkpoint", str(short_run(other)[1] / "model.pt")]
-    assert_one_line_error(algo, error_of(algo, argv), "algo", repr(other.ALGO), repr(algo.ALGO))
+    path = short_run(other)[1] / "model.pt"
+    argv = [*SHORT, "--eval-only", "--checkpoint", str(path)]
+    assert_one_line_error(algo, error_of(algo, argv), f"algo {other.ALGO!r}", repr(algo.ALGO), paths=[path])
 
 
-@pytest.mark.parametrize("flags, words", [(["--env", "MountainCarContinuous-v0"], ["env", "'Pendulum-v1'"]),
-                                          (["--hidden-size", "64"], ["hidden_size", "32", "64"])],
+@pytest.mark.parametrize("flags, words", [(["--env", "MountainCarContinuous-v0"],
+                                           ["env 'Pendulum-v1'", "'MountainCar"]),
+                                          (["--hidden-size", "64"], ["hidden_size 32", "64"])],
                          ids=["other-env", "other-hidden-size"])
 def test_checkpoint_for_another_env_or_network_is_refused(algo, short_run, flags, words):
-    """A checkpoint of another env or hidden size is refused with one line naming the mismatch."""
-    path = str(short_run(algo)[1] / "model.pt")
-    argv = [*FAST, "--eval-only", "--checkpoint", path, "--eval-episodes", "1", *flags]
-    assert_one_line_error(algo, error_of(algo, argv), *words)
+    """A checkpoint of another env or hidden size is refused with one line naming the mismatch (both values)."""
+    path = short_run(algo)[1] / "model.pt"
+    argv = [*FAST, "--eval-only", "--checkpoint", str(path), "--eval-episodes", "1", *flags]
+    assert_one_line_error(algo, error_of(algo, argv), *words, paths=[path])
 
 
 def test_refused_resume_leaves_the_run_untouched(algo, ddpg, td3, short_run, tmp_path):
@@ -289,24 +394,78 @@ def test_refused_resume_leaves_the_run_untouched(algo, ddpg, td3, short_run, tmp
     files = lambda: {str(p.relative_to(run_dir)): p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
     before = files()
     message = error_of(algo, [*SHORT, "--resume", str(run_dir / "model.pt")])
-    assert_one_line_error(algo, message, "algo", repr(other.ALGO), repr(algo.ALGO))
+    assert_one_line_error(algo, message, f"algo {other.ALGO!r}", repr(algo.ALGO), paths=[run_dir])
     assert files() == before
 
 
 # ---------------------------------------------------------------------------------------------
-# A copy of the file alone; determinism
+# A copy of the file alone, on the standard library, numpy, torch and gymnasium; determinism
 # ---------------------------------------------------------------------------------------------
+ALLOWED = set(sys.stdlib_module_names) | {"numpy", "torch", "gymnasium"}
+# Imported only inside a function, behind a flag or a fallback (README: optional): ADROIT's envs, W&B, the video's
+# writer, and mujoco for its version in config.json
+OPTIONAL = {"gymnasium_robotics", "wandb", "moviepy", "imageio", "mujoco"}
+# A sitecustomize for the copy's interpreter: any import the file itself makes of anything else fails, and is
+# named on stderr (imports made by numpy, torch and gymnasium themselves are theirs and go through)
+GUARD = """import importlib.abc, os, sys
+SCRIPT, ALLOWED = {script!r}, {allowed!r}
+class Guard(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        frame = sys._getframe(1)
+        while frame is not None and ("importlib" in frame.f_code.co_filename or frame.f_code.co_filename[0] == "<"):
+            frame = frame.f_back
+        mine = frame is not None and os.path.abspath(frame.f_code.co_filename) == SCRIPT
+        if mine and name.split(".")[0] not in ALLOWED:
+            print("kit-guard: blocked " + name, file=sys.stderr)
+            raise ModuleNotFoundError("the kit's file may not import " + name)
+sys.meta_path.insert(0, Guard())
+"""
+
+
+def test_the_file_imports_only_the_standard_library_numpy_torch_and_gymnasium(algo):
+    """Every import statement of the file: at its top, only the standard library, numpy, torch and gymnasium;
+    inside a function, those or one of the optional packages."""
+    tree = ast.parse(Path(algo.__file__).read_text())
+    top = {id(node) for node in tree.body}
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            roots = {alias.name.split(".")[0] for alias in node.names} if isinstance(node, ast.Import) else {
+                node.module.split(".")[0]}
+            assert roots <= (ALLOWED if id(node) in top else ALLOWED | OPTIONAL), (node.lineno, roots)
+
+
 def test_a_copy_of_the_file_runs_alone_in_an_empty_folder(algo, tmp_path):
-    """python <file>.py, copied alone into an empty folder, trains 300 steps and writes its run."""
-    script = shutil.copy(algo.__file__, tmp_path)
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "KIT_DIR")}
-    proc = subprocess.run([sys.executable, Path(script).name, *FAST, "--total-timesteps", "300", "--learning-starts", "100",
-                           "--eval-every", "300", "--eval-episodes", "1", "--run-name", "alone"],
-                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    """python <file>.py, copied alone into an empty folder, with every import the file makes of anything but the
+    standard library, numpy, torch and gymnasium failing (a guard in sitecustomize), trains 300 steps and writes
+    its run; the imports it tried and was refused are only optional ones, which it goes on without."""
+    (tmp_path / "alone").mkdir()
+    (tmp_path / "guard").mkdir()
+    script = Path(shutil.copy(algo.__file__, tmp_path / "alone")).resolve()
+    (tmp_path / "guard" / "sitecustomize.py").write_text(GUARD.format(script=str(script), allowed=sorted(ALLOWED)))
+    env = {**{k: v for k, v in os.environ.items() if k != "KIT_DIR"}, "PYTHONPATH": str(tmp_path / "guard")}
+    proc = run_child([sys.executable, script.name, *FAST, "--total-timesteps", "300", "--learning-starts", "100",
+                      "--eval-every", "300", "--eval-episodes", "1", "--run-name", "alone"], 300,
+                     cwd=tmp_path / "alone", env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    run_dir = tmp_path / "runs" / "alone"
+    blocked = {line.split()[-1] for line in proc.stderr.splitlines() if line.startswith("kit-guard: blocked ")}
+    assert {name.split(".")[0] for name in blocked} <= OPTIONAL, blocked
+    run_dir = tmp_path / "alone" / "runs" / "alone"
     assert {"config.json", "metrics.csv", "model.pt"} <= {p.name for p in run_dir.iterdir()}
     assert int(read_metrics(run_dir / "metrics.csv")[-1]["step"]) == 300
+
+
+def test_the_files_differ_only_in_their_algorithm_by_the_readmes_count():
+    """The three files share their Plumbing letter for letter (all from its header on), and `diff ddpg.py td3.py`
+    and `diff td3.py ddpgpp.py` change as many lines as the README says."""
+    plumbing = {name: text[text.index("\n# Plumbing"):] for name in ALGOS
+                for text in [(KIT_DIR / f"{name}.py").read_text()]}
+    assert plumbing["ddpg"] == plumbing["td3"] == plumbing["ddpgpp"]
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    counts = re.findall(r"`diff (\w+\.py) (\w+\.py)` \((\d+)(?: changed lines)?\)", readme)
+    assert {(a, b) for a, b, _ in counts} == {("ddpg.py", "td3.py"), ("td3.py", "ddpgpp.py")}, counts
+    for a, b, count in counts:
+        out = run_child(["diff", str(KIT_DIR / a), str(KIT_DIR / b)], 30).stdout
+        assert sum(line[:2] in ("< ", "> ") or line in ("<", ">") for line in out.splitlines()) == int(count), (a, b)
 
 
 DETERMINISM = {"ddpg": ("ddpg", []), "td3": ("td3", []), "ddpgpp": ("ddpgpp", []),

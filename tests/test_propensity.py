@@ -1,11 +1,16 @@
 """DDPG++'s propensity_weights (Algorithm 1, step 4): a logistic classifier between the buffer's and
-the actor's actions, and beta~ = min-max normalised P(actor | u) / P(buffer | u) at the buffer's.
-One seed's actions here (a stack of one, `fit`); tests/test_seeds.py fits several at once."""
+the actor's actions, and beta~ = min-max normalised P(actor | u) / P(buffer | u) at the buffer's; and what
+update gives it and logs of it. One seed's actions in the classifier's tests (a stack of one, `fit`);
+tests/test_seeds.py fits several at once."""
+import inspect
 import math
 
+import numpy as np
 import pytest
 import torch
 from torch.overrides import TorchFunctionMode
+
+from algo_helpers import generators, make_batch
 
 DIM, N = 3, 256
 
@@ -59,6 +64,35 @@ def test_mean_beta_estimates_the_unit_mean_of_the_density_ratio(ddpgpp, shifted)
     buffer, policy, _ = shifted
     _, _, beta_mean = fit(ddpgpp, buffer, policy)
     assert abs(float(beta_mean) - 1) <= 0.15
+
+
+def test_fit_minimises_the_mean_log_loss_plus_l2_on_w_with_a_free_intercept(ddpgpp, shifted):
+    """The classifier is the minimiser of the mean log-loss (buffer z = 1, actor z = 0) + l2 |w|^2, its intercept
+    b not penalised: found here independently, by L-BFGS in float64 on that objective. With Newton steps enough
+    to converge (12), the fit's beta~ = minmax exp(-(w.u + b)), mean raw beta = mean exp(-(w.u + b)) over the
+    buffer's actions, and accuracy are those of the optimum. (l2 = 0.05, so that the penalty moves it.)"""
+    buffer, policy, _ = shifted
+    l2, x = 0.05, torch.cat([buffer, policy]).double()
+    z = torch.cat([torch.ones(N), torch.zeros(N)]).double()
+    w, b = (torch.zeros(size, dtype=torch.float64, requires_grad=True) for size in (DIM, 1))
+    lbfgs = torch.optim.LBFGS([w, b], max_iter=1000, tolerance_grad=1e-12, tolerance_change=1e-14,
+                              line_search_fn="strong_wolfe")
+
+    def objective():
+        lbfgs.zero_grad()
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(x @ w + b, z) + l2 * (w ** 2).sum()
+        loss.backward()
+        return loss
+
+    lbfgs.step(objective)
+    with torch.no_grad():
+        raw = torch.exp(-(buffer.double() @ w + b))
+        accuracy = float((((x @ w + b) > 0) == (z > 0)).double().mean())
+    assert float(w.detach().norm()) > 0.3  # the two sets differ: a real fit
+    beta, got_accuracy, beta_mean = fit(ddpgpp, buffer, policy, l2=l2, steps=12)
+    assert torch.allclose(beta.double(), (raw - raw.min()) / (raw.max() - raw.min()), atol=1e-4)
+    assert float(beta_mean) == pytest.approx(float(raw.mean()), rel=1e-4)
+    assert abs(float(got_accuracy) - accuracy) <= 1 / (2 * N)
 
 
 def test_identical_sets_give_chance_accuracy_and_unit_weights(ddpgpp, shifted):
@@ -143,3 +177,32 @@ def test_fit_runs_on_the_meta_device(ddpgpp):
     beta, accuracy, beta_mean = ddpgpp.propensity_weights(torch.empty(3, N, DIM, device="meta"),
                                                           torch.empty(3, N, DIM, device="meta"))
     assert beta.shape == (3, N) and accuracy.shape == (3,) and beta_mean.shape == (3,)
+
+
+def test_update_fits_on_actions_over_the_action_scale_and_logs_the_fits_statistics(ddpgpp, monkeypatch):
+    """Step 4 in update: the classifier is given the buffer's actions u / scale and the actor's mu(x) / scale at the
+    same states (scale = (high - low) / 2, the README's features), --propensity-l2 and --propensity-steps; the
+    actor's loss is -mean(beta~ min(Q1, Q2)) with the beta~ it returns; the row logged holds that loss, the fit's
+    accuracy and mean raw beta, the mean of beta~ and its effective sample size (sum beta~)^2 / (n sum beta~^2):
+    by hand 1 / 4 for weights (1, 0, 0, 0), 9 / 10 for (1, 1, 0.5, 0.5)."""
+    args = ddpgpp.parse_args(["--propensity", "--hidden-size", "16", "--propensity-l2", "0.02",
+                              "--propensity-steps", "3"])
+    agent = ddpgpp.make_agent(args, 3, 2, np.array([-2.0, 0.0]), np.array([2.0, 1.0]), generators(2))
+    scale, batch = torch.tensor([2.0, 0.5]), make_batch(ddpgpp, 4, 3, 2)
+    beta = torch.tensor([[1.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.5, 0.5]])
+    calls, real = [], ddpgpp.propensity_weights
+
+    def stub(*a, **k):
+        calls.append(inspect.signature(real).bind(*a, **k).arguments)
+        return beta, torch.tensor([0.6, 0.7]), torch.tensor([1.5, 2.5])
+
+    monkeypatch.setattr(ddpgpp, "propensity_weights", stub)
+    mu = agent.actor(batch.obs).detach()
+    _, stats = ddpgpp.update(agent, batch, True, args, generators(2))
+    [call] = calls
+    assert torch.allclose(call["buffer_actions"], batch.actions / scale)
+    assert torch.allclose(call["policy_actions"], mu / scale)
+    assert (call["l2"], call["steps"]) == (0.02, 3)
+    loss = -(beta * agent.critic(batch.obs, mu).min(1).values).mean(-1)  # the critics after their step, as update's
+    assert torch.allclose(stats[:, 0], loss.detach(), rtol=1e-5)
+    assert torch.allclose(stats[:, 1:], torch.tensor([[0.6, 1.5, 0.25, 0.25], [0.7, 2.5, 0.75, 0.9]]))

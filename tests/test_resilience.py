@@ -1,6 +1,7 @@
 """Runs survive interruption, resume exactly, and refuse bad input cleanly (on Pendulum-v1)."""
 import csv
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from algo_helpers import kill_group, read_metrics, seconds
 from conftest import KIT_DIR
 
 # A small, fast configuration: 200-step episodes, so steps 600, 1000, ... are episode boundaries
@@ -58,20 +60,23 @@ def chunk_rows(folder):
     return {p.name: len(np.load(p)) for p in sorted((folder / "buffer").glob("*.npy"))}
 
 
-def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path):
+def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path, capsys):
     """Stopped at an episode boundary and resumed with no extra flag: the same metrics.csv and final
-    networks as an uninterrupted run. The buffer went to disk in three increments (rolling checkpoints at
-    400 and 800, the stop at 1000), each one only the rows added since the previous."""
+    networks as an uninterrupted run (and no word of a mid-episode resume). The buffer went to disk in three
+    increments (rolling checkpoints at 400 and 800, the stop at 1000), each one only the rows added since the
+    previous."""
     run(algo, tmp_path, "whole", "--total-timesteps", 1400)
     run(algo, tmp_path, "split", "--total-timesteps", 1400, "--stop-after-step", 1000, "--checkpoint-every", 400)
     first = torch.load(tmp_path / "split" / "model.pt", weights_only=False)
     assert first["step"] == 1000 and first["episode_boundary"] and first["buffer"]["added"] == 1000
-    assert chunk_rows(tmp_path / "split") == {"000000000000-000000000400-of-1000000.npy": 400,
-                                              "000000000400-000000000800-of-1000000.npy": 400,
-                                              "000000000800-000000001000-of-1000000.npy": 200}
+    assert chunk_rows(tmp_path / "split") == {"000000000000-000000000400-of-1400.npy": 400,  # (a ring of at most
+                                              "000000000400-000000000800-of-1400.npy": 400,  # --total-timesteps
+                                              "000000000800-000000001000-of-1400.npy": 200}  # rows)
     assert [name for *_, name in first["buffer"]["chunks"]] == list(chunk_rows(tmp_path / "split"))
     assert len(rows(tmp_path / "split" / "metrics.csv")) == 5  # rows at 200, 400, ..., 1000
+    capsys.readouterr()
     train(algo, "--total-timesteps", 1400, "--resume", str(tmp_path / "split" / "model.pt"), "--checkpoint-every", 400)
+    assert "mid-episode" not in capsys.readouterr().out
     assert rows(tmp_path / "split" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
     whole = torch.load(tmp_path / "whole" / "model.pt", weights_only=False)
     split = torch.load(tmp_path / "split" / "model.pt", weights_only=False)
@@ -87,13 +92,14 @@ def test_resume_restores_exactly_what_was_saved(ddpgpp, tmp_path):
     loaded = []
     with pytest.MonkeyPatch.context() as mp:  # keep the buffer the resumed run loaded
         real = ddpgpp.load_buffer
-        mp.setattr(ddpgpp, "load_buffer", lambda folders, buffer, saved: (loaded.append(buffer), real(folders, buffer, saved))[1])
+        mp.setattr(ddpgpp, "load_buffer", lambda folders, buffer, saved: (loaded.append(buffer),
+                                                                          real(folders, buffer, saved))[1])
         train(ddpgpp, "--total-timesteps", 700, "--resume", str(path), "--propensity")
     again = torch.load(path, weights_only=False)
     assert saved["step"] == again["step"] == 700 and saved["updates"] == again["updates"] == 400
     for key in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt", "rng", "buffer"):
         assert same_state(saved[key], again[key]), key
-    assert chunk_rows(tmp_path / "r") == chunks == {"000000000000-000000000700-of-1000000.npy": 700}  # nothing new to write
+    assert chunk_rows(tmp_path / "r") == chunks == {"000000000000-000000000700-of-1400.npy": 700}  # nothing new
     buffer = loaded[0]
     assert buffer.added == buffer.size == 700
     assert torch.equal(buffer.data[0, :700], torch.from_numpy(np.load(tmp_path / "r" / "buffer" / next(iter(chunks)))))
@@ -127,7 +133,8 @@ def test_resume_without_a_buffer_refills_it_before_the_next_update(ddpg, tmp_pat
     sample = ddpg.ReplayBuffer.sample
     monkeypatch.setattr(ddpg.ReplayBuffer, "sample", lambda self, *a: (sizes.append(self.size), sample(self, *a))[1])
     real_act = ddpg.act
-    monkeypatch.setattr(ddpg, "act", lambda *a, **k: (uniform.append(k.get("noise", a[2] if len(a) > 2 else 0)), real_act(*a, **k))[1])
+    noise_of = lambda *a, **k: k.get("noise", a[2] if len(a) > 2 else 0)
+    monkeypatch.setattr(ddpg, "act", lambda *a, **k: (uniform.append(noise_of(*a, **k)), real_act(*a, **k))[1])
     capsys.readouterr()
     train(ddpg, "--total-timesteps", 1400, "--resume", str(tmp_path / "r" / "model.pt"))
     out = capsys.readouterr().out
@@ -141,14 +148,20 @@ def test_a_signal_leaves_a_checkpoint_and_a_valid_csv(ddpgpp, tmp_path, sig):
     """SIGINT/SIGTERM mid-training: the run finishes its step, flushes, checkpoints and exits non-zero."""
     cmd = [sys.executable, str(KIT_DIR / "ddpgpp.py"), *FAST, "--total-timesteps", "100000",
            "--output-dir", str(tmp_path), "--run-name", "r"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     metrics = tmp_path / "r" / "metrics.csv"
-    deadline = time.time() + 60
-    while time.time() < deadline and (not metrics.exists() or len(metrics.read_text().splitlines()) < 4):
-        time.sleep(0.1)  # until a few rows past learning-starts exist
-    proc.send_signal(sig)
-    out, _ = proc.communicate(timeout=60)
+    try:  # whatever happens here, the 100,000-step child does not outlive the test
+        deadline = time.time() + seconds(60)
+        while time.time() < deadline and (not metrics.exists() or len(metrics.read_text().splitlines()) < 4):
+            time.sleep(0.1)  # until a few rows past learning-starts exist
+        assert proc.poll() is None, "the run ended before it was signalled"
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=seconds(60))
+    finally:
+        kill_group(proc)
+        proc.wait()
     assert proc.returncode != 0 and f"stopped by {sig.name}" in out
+    assert f"continue with --resume {tmp_path / 'r' / 'model.pt'}" in out
     lines = assert_valid_csv(metrics, ddpgpp.COLUMNS)
     ckpt = torch.load(tmp_path / "r" / "model.pt", weights_only=False)
     assert ckpt["step"] >= int(lines[-1].split(",")[0]) > 300
@@ -196,37 +209,27 @@ def test_a_second_ctrl_c_exits_at_once(ddpgpp, tmp_path, monkeypatch):
 def test_a_kill_during_a_checkpoint_leaves_a_checkpoint_that_resumes_exactly(td3, tmp_path, monkeypatch, where):
     """Killed at each point of the rolling checkpoint at step 800 (a half-written chunk, the chunk written but
     not named, a half-written model.pt, model.pt written but not renamed, renamed but the old chunks not yet
-    cleaned up): the checkpoint on disk loads, and resuming from it gives the uninterrupted run's metrics."""
+    cleaned up): the checkpoint on disk loads, and resuming from it gives the uninterrupted run's metrics.
+    The kill is made where the file is renamed into place (os.replace), the file written so far cut to half of
+    it for a half-written one: what a kill leaves on disk, whatever writes the file."""
     run(td3, tmp_path, "whole", "--total-timesteps", 1200, "--checkpoint-every", 400)
-    real_replace, real_save, real_np_save, calls = os.replace, torch.save, np.save, {"replace": 0}
-
-    def die_half_way(f):  # once the first checkpoint (step 400) has renamed its chunk and its model.pt
-        if calls["replace"] >= 2:
-            f.write(b"half")
-            raise KeyboardInterrupt
-
-    def np_save(f, rows):
-        die_half_way(f)
-        real_np_save(f, rows)
-
-    def torch_save(obj, f, *a, **k):
-        die_half_way(f)
-        real_save(obj, f, *a, **k)
+    real_replace, models = os.replace, []
 
     def replace(src, dst):
-        calls["replace"] += 1
-        number = {"chunk-written": 3, "model-written": 4}.get(where)
-        if calls["replace"] == number:
+        name = os.path.basename(dst)
+        chunk = os.path.basename(os.path.dirname(dst)) == "buffer" and "-000000000800-" in name  # step 800's chunk
+        model = name == "model.pt" and len(models) == 1  # the second model.pt, step 800's
+        if (chunk and where.startswith("chunk")) or (model and where.startswith("model")):
+            if where.endswith("half-written"):
+                os.truncate(src, os.path.getsize(src) // 2)
             raise KeyboardInterrupt
         real_replace(src, dst)
-        if where == "after-the-rename" and calls["replace"] == 4:
+        if name == "model.pt":
+            models.append(dst)
+        if model and where == "after-the-rename":
             raise KeyboardInterrupt
 
     monkeypatch.setattr(os, "replace", replace)
-    if where == "chunk-half-written":
-        monkeypatch.setattr(np, "save", np_save)
-    if where == "model-half-written":
-        monkeypatch.setattr(torch, "save", torch_save)
     with pytest.raises(KeyboardInterrupt):
         run(td3, tmp_path, "r", "--total-timesteps", 1200, "--checkpoint-every", 400)
     monkeypatch.undo()
@@ -234,7 +237,8 @@ def test_a_kill_during_a_checkpoint_leaves_a_checkpoint_that_resumes_exactly(td3
     assert ckpt["step"] == (800 if where == "after-the-rename" else 400)
     train(td3, "--total-timesteps", 1200, "--resume", str(tmp_path / "r" / "model.pt"), "--checkpoint-every", 400)
     assert rows(tmp_path / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
-    assert set(chunk_rows(tmp_path / "r")) == {name for *_, name in torch.load(tmp_path / "r" / "model.pt", weights_only=False)["buffer"]["chunks"]}
+    named = torch.load(tmp_path / "r" / "model.pt", weights_only=False)["buffer"]["chunks"]
+    assert set(chunk_rows(tmp_path / "r")) == {name for *_, name in named}
 
 
 @pytest.fixture
@@ -282,14 +286,74 @@ def test_refuses_to_overwrite_another_run(algo, tmp_path):
     assert "already holds a run" in str(error.value.code)
 
 
-@pytest.mark.parametrize("change", [("--env", "MountainCarContinuous-v0"), ("--hidden-size", "16")])
-def test_resume_refuses_a_mismatched_checkpoint(td3, tmp_path, change):
-    run(td3, tmp_path, "r", "--total-timesteps", 400)
-    argv = [str(a) for a in FAST + ["--total-timesteps", 800, "--resume", tmp_path / "r" / "model.pt"]]
-    argv[argv.index(change[0]) + 1] = change[1]
+# ---------------------------------------------------------------------------------------------
+# Resume refusals: a checkpoint of another env, network, seed or step, or with a buffer chunk missing; each a
+# one line error before anything changes. A td3 run stopped at step 700, mid-episode (Pendulum's episodes are
+# 200 steps), its buffer in chunks
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def stopped(tmp_path_factory):
+    """The model.pt of a td3 run with rolling checkpoints every 400 steps, stopped at step 700 of 1000."""
+    from conftest import load
+    tmp = tmp_path_factory.mktemp("stopped")
+    run(load("td3"), tmp, "r", "--total-timesteps", 1000, "--checkpoint-every", 400, "--stop-after-step", 700)
+    return tmp / "r" / "model.pt"
+
+
+def files(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def refusal(module, path, *argv):
+    """The one-line error of resuming `path` with argv, the path taken out of it; the run's folder unchanged."""
+    before = files(path.parent)
     with pytest.raises(SystemExit) as error:
-        td3.main(argv)
-    assert "checkpoint" in str(error.value.code) and change[1] in str(error.value.code)
+        train(module, "--resume", path, *argv)
+    message = error.value.code
+    assert isinstance(message, str) and "\n" not in message and message.startswith(f"{module.ALGO}.py: error: ")
+    assert files(path.parent) == before
+    return message.replace(str(path.parent), "<run>")
+
+
+@pytest.mark.parametrize("flags, words", [(["--env", "MountainCarContinuous-v0"],
+                                           "is for env 'Pendulum-v1', this run has 'MountainCarContinuous-v0'"),
+                                          (["--hidden-size", "16"], "is for hidden_size 32, this run has 16"),
+                                          (["--seed", "2"], "is for seed 1, this run has 2")],
+                         ids=["other-env", "other-hidden-size", "other-seed"])
+def test_resume_refuses_a_checkpoint_of_another_env_network_or_seed(td3, stopped, flags, words):
+    assert words in refusal(td3, stopped, "--total-timesteps", 1000, *flags)
+
+
+@pytest.mark.parametrize("flags, words", [(["--total-timesteps", 600],
+                                           "--total-timesteps (600) is below the checkpoint's step (700)"),
+                                          (["--total-timesteps", 1000, "--stop-after-step", 700],
+                                           "--stop-after-step (700) must be after the checkpoint's step (700)")],
+                         ids=["total-below-the-step", "stop-at-the-step"])
+def test_resume_refuses_a_budget_that_ends_at_or_before_the_checkpoints_step(td3, stopped, flags, words):
+    assert words in refusal(td3, stopped, *flags)
+
+
+def test_resume_refuses_a_checkpoint_whose_buffer_chunk_is_missing(td3, stopped, tmp_path):
+    """One of the chunks model.pt names deleted: refused, naming it."""
+    shutil.copytree(stopped.parent, tmp_path / "r")
+    chunk = torch.load(stopped, weights_only=False)["buffer"]["chunks"][0][2]
+    (tmp_path / "r" / "buffer" / chunk).unlink()
+    message = refusal(td3, tmp_path / "r" / "model.pt", "--total-timesteps", 1000)
+    assert f"names the buffer chunk buffer/{chunk}, which is missing" in message
+
+
+def test_a_mid_episode_resume_says_so_and_starts_a_new_episode(td3, stopped, tmp_path, capsys):
+    """Resumed from step 700 (an episode had run 100 of its 200 steps): the resume says it starts a new episode,
+    and it does: the first episode after the resume runs steps 701-900, so the row at step 800 has no finished
+    episode and the row at 1000 one of 200 steps (had it gone on with the old one, that would end at 800)."""
+    assert not torch.load(stopped, weights_only=False)["episode_boundary"]
+    shutil.copytree(stopped.parent, tmp_path / "r")
+    capsys.readouterr()
+    train(td3, "--total-timesteps", 1000, "--resume", tmp_path / "r" / "model.pt")
+    assert "the checkpoint fell mid-episode: the resumed run starts a new episode" in capsys.readouterr().out
+    after = {int(r["step"]): r for r in read_metrics(tmp_path / "r" / "metrics.csv") if int(r["step"]) > 700}
+    assert sorted(after) == [800, 1000] and after[800]["train_episodes"] == ""
+    assert (after[1000]["train_episodes"], float(after[1000]["train_length"])) == ("1", 200)
 
 
 def test_resume_refuses_a_checkpoint_of_another_file(ddpg, td3, tmp_path):
@@ -301,7 +365,8 @@ def test_resume_refuses_a_checkpoint_of_another_file(ddpg, td3, tmp_path):
 
 def add_row(buffer, i):
     """Transition i of both seeds (seed k's observation i + 100 k)."""
-    buffer.add(np.array([[i], [i + 100]]), np.zeros((2, 1)), np.array([i, i]), np.zeros(2), np.array([[i + 1], [i + 101]]))
+    buffer.add(np.array([[i], [i + 100]]), np.zeros((2, 1)), np.array([i, i]), np.zeros(2),
+               np.array([[i + 1], [i + 101]]))
 
 
 @pytest.mark.parametrize("capacity", [3, 5, 10])
@@ -327,15 +392,6 @@ def test_buffer_chunks_restore_under_any_capacity(algo, capacity, tmp_path):
         assert rows == [t + 100 * k for t in kept]
     add_row(restored, 7)
     assert sorted(restored.data[0, :restored.size, 0].tolist()) == sorted(kept + [7])[-capacity:]
-
-
-def test_soft_update_records_no_autograd_history(algo):
-    """Polyak steps on the targets must not build a graph (it grew by about 7 KB a step, without end)."""
-    online, target = (algo.Critic(3, 1, 8, 2, [torch.Generator().manual_seed(s)]) for s in (0, 1))
-    target.requires_grad_(False)
-    for _ in range(3):
-        algo.soft_update(target, online, 0.5)
-    assert all(p.grad_fn is None and not p.requires_grad for p in target.parameters())
 
 
 def test_resume_under_another_buffer_size_keeps_the_newest_rows(td3, tmp_path, monkeypatch):

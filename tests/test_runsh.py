@@ -6,12 +6,13 @@ that runs the tests ($PYTHON), whatever `python` on PATH is."""
 import os
 import shlex
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
+
+from algo_helpers import run_child
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_SH = ROOT / "run.sh"
@@ -20,8 +21,8 @@ HEADER = ("step,time,sps,train_return,train_length,train_episodes,eval_return,ev
 
 
 def run_sh(*args, script=RUN_SH, check=True, env=None):
-    result = subprocess.run(["bash", str(script), *map(str, args)], capture_output=True, text=True, timeout=60,
-                            env={**os.environ, "PYTHON": sys.executable, **(env or {})})
+    result = run_child(["bash", str(script), *map(str, args)], 60,
+                       env={**os.environ, "PYTHON": sys.executable, **(env or {})})
     if check:
         assert result.returncode == 0, result.stderr
     return result
@@ -32,7 +33,7 @@ def processes(*args):
     out = run_sh(args[0], "--dry-run", *args[1:]).stdout
     found = []
     for line in out.splitlines():
-        if line.startswith("#"):
+        if line.startswith(("#", "run.sh: ")):  # run.sh's notes: what it skips, resumes, plans
             continue
         words = shlex.split(line)
         flags, i = {"python": words[0], "file": Path(words[1]).name}, 2
@@ -55,11 +56,17 @@ def commands(*args):
             for p in processes(*args) for seed in range(int(p["seed"]), int(p["seed"]) + int(p["num-seeds"]))]
 
 
+# Grids whose planning (each process sized by the files, which make its env) cannot run here: ADROIT's env needs
+# gymnasium-robotics, which the kit does not install
+UNPLANNED = {"adroit": ["--", "--no-check-resources"]}
+
+
 def write_run(folder, steps, total, eval_last=True, checkpoint=False):
     """A fake run folder: metrics.csv with rows every 1000 steps up to `steps`, maybe a model.pt."""
     folder.mkdir(parents=True)
     (folder / "config.json").write_text("{}")
-    rows = [f"{s},1,1,-100,200,1,{'-90' if eval_last or s < steps else ''},5,,,,,,,,\n" for s in range(1000, steps + 1, 1000)]
+    rows = [f"{s},1,1,-100,200,1,{'-90' if eval_last or s < steps else ''},5,,,,,,,,\n"
+            for s in range(1000, steps + 1, 1000)]
     (folder / "metrics.csv").write_text(HEADER + "".join(rows))
     if checkpoint:
         (folder / "model.pt").write_text("checkpoint")
@@ -70,17 +77,43 @@ def write_run(folder, steps, total, eval_last=True, checkpoint=False):
     ("adroit", 1, 2), ("ablation", 2, 5 * 2), ("quick", None, (2 * 3 + 1) * 3), ("mid", None, (2 * 3 + 3) * 3),
     ("hopper", None, (3 + 3) * 3), ("smoke", None, 2)])
 def test_grid_sizes(experiment, seeds, count, tmp_path):
-    args = [experiment, "--output-dir", tmp_path] + (["--seeds", seeds] if seeds else [])
+    args = [experiment, "--output-dir", tmp_path, *(["--seeds", seeds] if seeds else []),
+            *UNPLANNED.get(experiment, [])]
     runs = commands(*args)
     assert len(runs) == count
     assert len({r["run-name"] for r in runs}) == count
-    assert {int(r["seed"]) for r in runs} == set(range(1, (seeds or {"quick": 3, "mid": 3, "hopper": 3, "smoke": 2}.get(experiment, 10)) + 1))
+    seeds = seeds or {"quick": 3, "mid": 3, "hopper": 3, "smoke": 2}.get(experiment, 10)
+    assert {int(r["seed"]) for r in runs} == set(range(1, seeds + 1))
+
+
+def test_mid_grid(tmp_path):
+    """mid: HalfCheetah and Walker2d at 300k steps with each file at its defaults, and on HalfCheetah at 100k ddpgpp
+    with TD3's learning rate (1e-3), TD3's exploration noise (0.1), and both; 3 seeds each, the paper's per-env
+    burn-in (10000 on HalfCheetah, 1000 on Walker2d)."""
+    cells = {}
+    for r in commands("mid", "--output-dir", tmp_path):
+        arm = tuple((flag, r[flag]) for flag in ("learning-rate", "exploration-noise") if flag in r)
+        cells.setdefault((r["env"], r["file"], r["total-timesteps"], arm), set()).add(int(r["seed"]))
+        assert r["learning-starts"] == {"HalfCheetah-v4": "10000", "Walker2d-v4": "1000"}[r["env"]]
+    rate, noise = ("learning-rate", "1e-3"), ("exploration-noise", "0.1")
+    arms = [(rate,), (noise,), (rate, noise)]
+    assert cells == {**{(f"{env}-v4", f"{algo}.py", "300000", ()): {1, 2, 3} for env in ("HalfCheetah", "Walker2d")
+                        for algo in ("ddpg", "td3", "ddpgpp")},
+                     **{("HalfCheetah-v4", "ddpgpp.py", "100000", arm): {1, 2, 3} for arm in arms}}
+
+
+def test_seeds_per_process_is_5_by_default(tmp_path):
+    """Without --seeds-per-process each grid cell's seeds run 5 to a process: table1's 10 seeds as 1-5 and 6-10."""
+    groups = {(p["run-name"], int(p["seed"]), int(p["num-seeds"]))
+              for p in processes("table1", "--output-dir", tmp_path)}
+    assert {(first, count) for _, first, count in groups} == {(1, 5), (6, 5)} and len(groups) == 6 * 3 * 2
 
 
 def test_table1_paper_settings(tmp_path):
     runs = commands("table1", "--seeds", 1, "--output-dir", tmp_path)
+    envs = ("HalfCheetah", "Walker2d", "Hopper", "Humanoid", "Ant", "Swimmer")
     assert {(r["env"], r["file"]) for r in runs} == {(f"{e}-v4", f"{a}.py") for a in ("ddpg", "td3", "ddpgpp")
-                                                     for e in ("HalfCheetah", "Walker2d", "Hopper", "Humanoid", "Ant", "Swimmer")}
+                                                     for e in envs}
     for r in runs:
         base = r["env"].split("-v")[0]
         assert r["learning-starts"] == ("10000" if base in ("HalfCheetah", "Ant") else "1000")
@@ -95,7 +128,8 @@ def test_env_version_and_env(tmp_path):
     assert {r["env"] for r in commands("table1", "--seeds", 1, "--env-version", 5)} == {
         f"{e}-v5" for e in ("HalfCheetah", "Walker2d", "Hopper", "Humanoid", "Ant", "Swimmer")}
     assert {r["env"] for r in commands("ablation", "--seeds", 1, "--env", "Walker2d")} == {"Walker2d-v4"}
-    assert {r["env"] for r in commands("adroit", "--seeds", 1, "--env-version", 5)} == {"AdroitHandDoor-v1"}
+    assert {r["env"] for r in commands("adroit", "--seeds", 1, "--env-version", 5, *UNPLANNED["adroit"])} == {
+        "AdroitHandDoor-v1"}
     assert run_sh("table1", "--env-version", 3, "--dry-run", check=False).returncode == 1
 
 
@@ -123,14 +157,18 @@ def test_run_names_and_flags():
     assert runs["delay__Hopper-v4__td3__policy-frequency-8__s1"]["policy-frequency"] == "8"
     assert {r["file"] for r in runs.values() if r["exp-name"] == "delay"} == {"td3.py"}
     propensity = commands("propensity", "--seeds", 1)
-    assert [r["run-name"] for r in propensity] == ["propensity__Humanoid-v4__td3__s1", "propensity__Humanoid-v4__ddpgpp__s1",
+    assert [r["run-name"] for r in propensity] == ["propensity__Humanoid-v4__td3__s1",
+                                                   "propensity__Humanoid-v4__ddpgpp__s1",
                                                    "propensity__Humanoid-v4__ddpgpp__propensity__s1"]
 
 
 def test_jobs_threads_and_extra_flags():
-    assert {r["threads"] for r in commands("smoke", "--jobs", 2)} == {str(max(1, len(os.sched_getaffinity(0)) // 2))}
+    """--jobs N: each process gets --threads nproc / N (at least 1), nproc read as run.sh reads it."""
+    cpus = int(run_child(["nproc"], 10, env={**os.environ, "PYTHON": sys.executable}).stdout)
+    assert {r["threads"] for r in commands("smoke", "--jobs", 2)} == {str(max(1, cpus // 2))}
     assert {r["threads"] for r in commands("smoke", "--jobs", 1000)} == {"1"}
-    assert all(r["device"] == "cuda" and r["save-buffer"] is True for r in commands("smoke", "--", "--device", "cuda", "--save-buffer"))
+    runs = commands("smoke", "--", "--device", "cuda", "--save-buffer", "--no-check-resources")  # (no CUDA to plan on)
+    assert all(r["device"] == "cuda" and r["save-buffer"] is True for r in runs)
 
 
 def test_seeds_pack_into_processes_of_k(tmp_path):
@@ -158,7 +196,8 @@ def test_skip_resume_and_move_aside(tmp_path):
     write_run(Path(f"{d}3"), 2000, 2000, eval_last=False)          # no final eval, no checkpoint: moved aside
     out3 = run_sh("smoke", "--seeds", 4, "--output-dir", tmp_path, "--dry-run").stdout
     assert f"# skip {d}1: finished" in out
-    groups = [(int(p["seed"]), int(p["num-seeds"]), p.get("resume")) for p in processes("smoke", "--seeds", 4, "--output-dir", tmp_path)]
+    groups = [(int(p["seed"]), int(p["num-seeds"]), p.get("resume"))
+              for p in processes("smoke", "--seeds", 4, "--output-dir", tmp_path)]
     assert groups == [(2, 1, f"{d}{{seed}}/model.pt"), (3, 2, None)]
     assert out.count("--resume") == 1
     assert f"# move aside {d}3: unfinished, no checkpoint" in out3
@@ -171,7 +210,8 @@ def test_seeds_resume_together_only_from_one_step(tmp_path):
     for seed, step in ((1, 1000), (2, 1000), (3, 1500)):
         write_run(Path(f"{d}{seed}"), step, 2000)
         torch.save({"step": step}, Path(f"{d}{seed}") / "model.pt")
-    groups = [(int(p["seed"]), int(p["num-seeds"]), "resume" in p) for p in processes("smoke", "--seeds", 4, "--output-dir", tmp_path)]
+    groups = [(int(p["seed"]), int(p["num-seeds"]), "resume" in p)
+              for p in processes("smoke", "--seeds", 4, "--output-dir", tmp_path)]
     assert groups == [(1, 2, True), (3, 1, True), (4, 1, False)]
 
 
@@ -196,7 +236,8 @@ def test_local_run_skips_resumes_and_moves_aside(fake_kit, tmp_path):
     write_run(Path(f"{d}1"), 2000, 2000)
     write_run(Path(f"{d}2"), 1000, 2000, checkpoint=True)
     write_run(Path(f"{d}3"), 1000, 2000)
-    result = run_sh("smoke", "--seeds", 4, "--jobs", 2, "--output-dir", out, script=fake_kit / "run.sh",
+    result = run_sh("smoke", "--seeds", 4, "--jobs", 2, "--output-dir", out, "--", "--no-check-resources",
+                    script=fake_kit / "run.sh",  # (the stub cannot plan the grid)
                     env={"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(fake_kit / ".venv" / "bin" / "python")})
     assert "4 runs in 1 processes: 1 finished before, 3 started, 0 processes failed or stopped" in result.stdout
     ran = {p.name: p.read_text().split() for p in (tmp_path / "args").iterdir()}
@@ -219,8 +260,8 @@ def test_the_python_it_runs(fake_kit, tmp_path):
     plain = {k: v for k, v in os.environ.items() if k not in ("PYTHON", "VIRTUAL_ENV", "CONDA_PREFIX")}
 
     def python(**env):
-        result = subprocess.run(["bash", str(fake_kit / "run.sh"), "smoke", "--dry-run", "--output-dir", str(tmp_path)],
-                                capture_output=True, text=True, env={**plain, **env}, cwd=tmp_path, timeout=60)
+        result = run_child(["bash", str(fake_kit / "run.sh"), "smoke", "--dry-run", "--output-dir", str(tmp_path),
+                            "--", "--no-check-resources"], 60, env={**plain, **env}, cwd=tmp_path)  # (stubs: no plan)
         return shlex.split(result.stdout.splitlines()[-1])[0]
 
     assert python(PYTHON="/opt/some/python", VIRTUAL_ENV=str(venv)) == "/opt/some/python"
@@ -242,8 +283,9 @@ def test_sbatch_script(tmp_path, per_process, tasks):
                     "--seeds-per-process", per_process).stdout
     lines = script.splitlines()
     assert lines[0] == "#!/usr/bin/env bash"
-    for line in (f"#SBATCH --array=0-{tasks - 1}", "#SBATCH --signal=B:TERM@300", "#SBATCH --requeue", "#SBATCH --partition=gpu",
-                 "#SBATCH --time=12:00:00", "#SBATCH --mem=8G", "#SBATCH --account=rl", "#SBATCH --cpus-per-task=4",
+    for line in (f"#SBATCH --array=0-{tasks - 1}", "#SBATCH --signal=B:TERM@300", "#SBATCH --requeue",
+                 "#SBATCH --partition=gpu", "#SBATCH --time=12:00:00", "#SBATCH --mem=8G", "#SBATCH --account=rl",
+                 "#SBATCH --cpus-per-task=4",
                  f"#SBATCH --output={tmp_path}/slurm-%A_%a.out"):
         assert line in lines
     assert "launch_pack ()" in script and "tee -ia" in script
@@ -258,18 +300,19 @@ def test_sbatch_script(tmp_path, per_process, tasks):
         assert words[5] == sys.executable and words[6].endswith(".py") and words[words.index("--threads") + 1] == "4"
         seeds |= {(template, s) for s in range(int(first), int(first) + int(count))}
     assert len(seeds) == 36
-    assert subprocess.run(["bash", "-n"], input=script, text=True).returncode == 0
+    assert run_child(["bash", "-n"], 30, input=script).returncode == 0
     bare = run_sh("smoke", "--slurm", "--dry-run", "--seeds-per-process", 1).stdout
     assert "#SBATCH --array=0-1" in bare and "--partition" not in bare and "--time" not in bare
-    assert "#SBATCH --array=0-1%1" in run_sh("smoke", "--slurm", "--dry-run", "--jobs", 1, "--seeds-per-process", 1).stdout
+    limited = run_sh("smoke", "--slurm", "--dry-run", "--jobs", 1, "--seeds-per-process", 1).stdout
+    assert "#SBATCH --array=0-1%1" in limited
 
 
 def test_sbatch_task_skips_a_finished_run(tmp_path):
     write_run(tmp_path / "smoke__Pendulum-v1__ddpgpp__s2", 2000, 2000)
     script = tmp_path / "job.sh"
-    script.write_text(run_sh("smoke", "--slurm", "--dry-run", "--output-dir", tmp_path, "--seeds-per-process", 1).stdout)
-    result = subprocess.run(["bash", str(script)], env={**os.environ, "SLURM_ARRAY_TASK_ID": "1"},
-                            capture_output=True, text=True, timeout=30)
+    script.write_text(run_sh("smoke", "--slurm", "--dry-run", "--output-dir", tmp_path, "--seeds-per-process", 1)
+                      .stdout)
+    result = run_child(["bash", str(script)], 30, env={**os.environ, "SLURM_ARRAY_TASK_ID": "1"})
     assert result.returncode == 0 and "skip" in result.stdout and "finished" in result.stdout
 
 
@@ -289,19 +332,25 @@ def test_help_test_bench_and_errors(fake_kit, tmp_path):
     assert run_sh("quick", "--bogus", check=False).returncode == 1
 
 
-def test_bash_syntax_and_shellcheck():
-    assert subprocess.run(["bash", "-n", str(RUN_SH)]).returncode == 0
-    if shutil.which("shellcheck"):
-        result = subprocess.run(["shellcheck", str(RUN_SH)], capture_output=True, text=True)
-        assert result.returncode == 0, result.stdout
+def test_bash_syntax():
+    result = run_child(["bash", "-n", str(RUN_SH)], 30)
+    assert result.returncode == 0, result.stderr
 
 
+@pytest.mark.skipif(not shutil.which("shellcheck"), reason="shellcheck is not installed here (CI installs it)")
+def test_shellcheck():
+    result = run_child(["shellcheck", str(RUN_SH)], 60)
+    assert result.returncode == 0, result.stdout
+
+
+@pytest.mark.slow
 def test_bench_prints_every_configuration_and_the_breakdown():
     """A functional check of `run.sh bench` at a tiny budget on Pendulum (its numbers mean nothing here):
-    a row per file and batch with a cell per K, and the propensity, random-stream and denormal lines."""
-    result = subprocess.run(["bash", str(RUN_SH), "bench", "--env", "Pendulum-v1", "--rounds", "1", "--steps", "100",
-                             "--learning-starts", "20", "--ks", "1 2", "--batches", "100 256"], capture_output=True,
-                            text=True, timeout=400, env={**os.environ, "PYTHON": sys.executable})
+    a row per file and batch with a cell per K, and the propensity, random-stream and denormal lines.
+    Slow: 32 short training runs and their FLOP counts (6 minutes here beside a training sweep)."""
+    result = run_child(["bash", str(RUN_SH), "bench", "--env", "Pendulum-v1", "--rounds", "1", "--steps", "100",
+                        "--learning-starts", "20", "--ks", "1 2", "--batches", "100 256"], 400,
+                       env={**os.environ, "PYTHON": sys.executable})
     assert result.returncode == 0, result.stderr[-2000:]
     rows = [line.split("|")[1:-1] for line in result.stdout.splitlines() if line.startswith("| ") and ".py" in line]
     labels = [(cells[0].strip(), cells[1].strip()) for cells in rows]

@@ -11,7 +11,8 @@ from test_resilience import rows, same_state
 
 OBS, ACT, BATCH, SEEDS = 5, 2, 64, [4, 5, 6]
 VARIANTS = {"ddpg": ("ddpg", []), "td3": ("td3", []), "ddpgpp": ("ddpgpp", []),
-            "ddpgpp-propensity": ("ddpgpp", ["--propensity"]), "ddpgpp-propensity-q1": ("ddpgpp", ["--propensity", "--no-actor-min-q"])}
+            "ddpgpp-propensity": ("ddpgpp", ["--propensity"]),
+            "ddpgpp-propensity-q1": ("ddpgpp", ["--propensity", "--no-actor-min-q"])}
 
 
 @pytest.fixture(params=list(VARIANTS))
@@ -39,7 +40,8 @@ def random_batch(module, seeds, dtype=torch.float32, seed=0):
 
 def seed_state(agent, k):
     """Seed k's slice of every parameter, target parameter and Adam moment, and the Adam step counts."""
-    state = {f"{net}.{name}": p.detach()[k] for net, module in zip(("actor", "critic", "actor_target", "critic_target"), agent)
+    state = {f"{net}.{name}": p.detach()[k]
+             for net, module in zip(("actor", "critic", "actor_target", "critic_target"), agent)
              for name, p in module.named_parameters()}
     for name, opt in zip(("actor_opt", "critic_opt"), agent[4:]):
         for i, p in enumerate(opt.param_groups[0]["params"]):
@@ -57,22 +59,35 @@ def updates(module, agent, batch, args, rngs, n=4):
 def test_a_stacked_update_equals_single_seed_updates(variant):
     """K seeds' updates in one stack equal K single-seed updates on the same minibatches: every parameter,
     target and Adam state to 1e-6 relative, and the statistics. In float64, so that what is compared is
-    the arithmetic (float32 rounds a stack of one in another kernel than a stack of three, by an ulp)."""
+    the arithmetic (float32 rounds a stack of one in another kernel than a stack of three, by an ulp).
+    On the CPU always; where CUDA is available also on the GPU (the device's generators, networks and
+    minibatches), in float64 to 1e-6 and in float32, the dtype the files train in, to 1e-4 of each
+    tensor's norm: the rounding of four updates, far below what a seed-mixing bug changes (order 1)."""
     module, extra = variant
     args = module.parse_args(extra)
-    batch = random_batch(module, len(SEEDS), torch.float64)
-    group, group_rngs = agent_of(module, args, SEEDS, torch.float64)
-    group_stats = updates(module, group, batch, args, group_rngs)
-    for k, seed in enumerate(SEEDS):
-        alone, rngs = agent_of(module, args, [seed], torch.float64)
-        alone_stats = updates(module, alone, module.Batch(*(t[k:k + 1] for t in batch)), args, rngs)
-        want, got = seed_state(alone, 0), seed_state(group, k)
-        assert want.keys() == got.keys() and any(".exp_avg_sq" in key for key in want)
-        for key in want:
-            assert (got[key] - want[key]).norm() <= 1e-6 * want[key].norm() + 1e-30, key
-        for (c1, a1), (c2, a2) in zip(group_stats, alone_stats):
-            assert torch.allclose(c1[k], c2[0], rtol=1e-6) and (a1 is None) == (a2 is None)
-            assert a1 is None or torch.allclose(a1[k], a2[0], rtol=1e-6, atol=1e-9)
+    cases = [("cpu", torch.float64, 1e-6)] + ([("cuda", torch.float64, 1e-6), ("cuda", torch.float32, 1e-4)]
+                                              if torch.cuda.is_available() else [])
+    for device, dtype, tol in cases:
+        def agent_on(seeds):  # agent_of's networks moved to the device (Adam's state is made there), its generators too
+            agent, _ = agent_of(module, args, seeds, dtype)
+            for net in agent[:4]:
+                net.to(device)
+            return agent, [torch.Generator(device).manual_seed(s) for s in seeds]
+
+        batch = module.Batch(*(t.to(device) for t in random_batch(module, len(SEEDS), dtype)))
+        group, group_rngs = agent_on(SEEDS)
+        group_stats = updates(module, group, batch, args, group_rngs)
+        for k, seed in enumerate(SEEDS):
+            alone, rngs = agent_on([seed])
+            alone_stats = updates(module, alone, module.Batch(*(t[k:k + 1] for t in batch)), args, rngs)
+            want, got = seed_state(alone, 0), seed_state(group, k)
+            assert want.keys() == got.keys() and any(".exp_avg_sq" in key for key in want)
+            assert all(v.device.type == device for v in got.values() if v.dim()), device
+            for key in want:
+                assert (got[key] - want[key]).norm() <= tol * want[key].norm() + 1e-30, (device, dtype, key)
+            for (c1, a1), (c2, a2) in zip(group_stats, alone_stats):
+                assert torch.allclose(c1[k], c2[0], rtol=tol) and (a1 is None) == (a2 is None), (device, dtype)
+                assert a1 is None or torch.allclose(a1[k], a2[0], rtol=tol, atol=1e-9 if tol < 1e-5 else 1e-6)
 
 
 def test_changing_one_seeds_minibatch_changes_no_other_seed(variant):
@@ -101,7 +116,8 @@ def test_propensity_fit_of_a_stack_is_each_seeds_own_fit(ddpgpp):
     """The classifier of a stack of seeds fits each seed on its own actions: the same beta~, accuracy and
     mean beta as a fit of that seed alone (min-max normalised over that seed's batch only)."""
     g = torch.Generator().manual_seed(3)
-    buffer, policy = torch.randn(3, 128, ACT, generator=g), torch.randn(3, 128, ACT, generator=g) + torch.tensor([0.0, 1.0, 3.0])[:, None, None]
+    buffer = torch.randn(3, 128, ACT, generator=g)
+    policy = torch.randn(3, 128, ACT, generator=g) + torch.tensor([0.0, 1.0, 3.0])[:, None, None]
     stacked = ddpgpp.propensity_weights(buffer, policy)
     for k in range(3):
         alone = ddpgpp.propensity_weights(buffer[k:k + 1], policy[k:k + 1])
@@ -165,7 +181,8 @@ def test_a_seed_in_a_group_starts_and_draws_as_it_does_alone(variant, tmp_path, 
     assert not torch.equal(first_group.obs[0], first_group.obs[1])
     assert len(group["draws"]) == len(alone["draws"]) > 0
     assert all(torch.equal(g[1], a[0]) and not torch.equal(g[0], g[1]) for g, a in zip(group["draws"], alone["draws"]))
-    group_rows, alone_rows = read_metrics(tmp_path / "g__s2" / "metrics.csv"), read_metrics(tmp_path / "alone" / "metrics.csv")
+    group_rows = read_metrics(tmp_path / "g__s2" / "metrics.csv")
+    alone_rows = read_metrics(tmp_path / "alone" / "metrics.csv")
     burn_in = [r for r in alone_rows if int(r["step"]) <= STARTS]
     assert len(burn_in) == 2 and [r["train_return"] for r in group_rows[:2]] == [r["train_return"] for r in burn_in]
     assert burn_in[-1]["eval_return"]
@@ -186,7 +203,8 @@ def test_run_names_fill_in_each_seed(td3, tmp_path):
     assert len(defaults) == 2 and [name.split("__")[2] for name in defaults] == ["7", "8"]
     assert [p.split("/")[-1] for p in result["run_dirs"]] == defaults
     import json
-    assert [json.loads((tmp_path / n / "config.json").read_text())["args"]["seed"] for n in ("a-7-b", "a-8-b")] == [7, 8]
+    configs = [json.loads((tmp_path / name / "config.json").read_text()) for name in ("a-7-b", "a-8-b")]
+    assert [config["args"]["seed"] for config in configs] == [7, 8]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -224,13 +242,17 @@ def test_a_group_resumes_under_another_group_size(td3, tmp_path):
         group_run(td3, tmp_path, f"one{seed}", "--total-timesteps", 1000, "--seed", seed, "--stop-after-step", 700)
     saved = {path: load_ckpt(path) for path in tmp_path.glob("*/model.pt")}
     for seed in (1, 2):  # the group, one seed at a time
-        td3.main([str(a) for a in [*RESUME, "--total-timesteps", 700, "--seed", seed, "--resume", tmp_path / f"g__s{seed}" / "model.pt"]])
-    td3.main([str(a) for a in [*RESUME, "--total-timesteps", 700, "--num-seeds", 2, "--resume", tmp_path / "one{seed}" / "model.pt"]])
+        td3.main([str(a) for a in [*RESUME, "--total-timesteps", 700, "--seed", seed,
+                                   "--resume", tmp_path / f"g__s{seed}" / "model.pt"]])
+    td3.main([str(a) for a in [*RESUME, "--total-timesteps", 700, "--num-seeds", 2,
+                               "--resume", tmp_path / "one{seed}" / "model.pt"]])
     for path, before in saved.items():
         after = load_ckpt(path)
-        for key in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt", "rng", "buffer", "step", "updates"):
+        for key in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt", "rng", "buffer",
+                    "step", "updates"):
             assert same_state(before[key], after[key]), (path, key)
-    assert not same_state(saved[tmp_path / "g__s1" / "model.pt"]["actor"], saved[tmp_path / "g__s2" / "model.pt"]["actor"])
+    assert not same_state(saved[tmp_path / "g__s1" / "model.pt"]["actor"],
+                          saved[tmp_path / "g__s2" / "model.pt"]["actor"])
 
 
 @pytest.fixture(scope="module")
@@ -244,13 +266,15 @@ def group_checkpoints(tmp_path_factory):
 
 @pytest.mark.parametrize("case, flags, words", [
     ("other-file", ["--file", "td3"], ["algo 'ddpgpp'", "'td3'"]),
-    ("other-env", ["--env", "MountainCarContinuous-v0"], ["env 'Pendulum-v1'", "MountainCarContinuous-v0"]),
-    ("other-size", ["--hidden-size", "16"], ["hidden_size 32", "16"]),
+    ("other-env", ["--env", "MountainCarContinuous-v0"],
+     ["env 'Pendulum-v1', this run has 'MountainCarContinuous-v0'"]),
+    ("other-size", ["--hidden-size", "16"], ["hidden_size 32, this run has 16"]),
     ("more-seeds", ["--num-seeds", "3"], ["g__s3", "does not exist"]),
     ("other-seeds", ["--seed", "2"], ["g__s3", "does not exist"]),
     ("no-seed-in-path", ["--resume-plain"], ["{seed}"]),
 ])
-def test_a_groups_checkpoints_are_refused_by_another_run(group_checkpoints, ddpg, td3, ddpgpp, case, flags, words, tmp_path):
+def test_a_groups_checkpoints_are_refused_by_another_run(group_checkpoints, ddpg, td3, ddpgpp, case, flags, words,
+                                                         tmp_path):
     """Resuming a group's checkpoints with another file, env, network size or seed count: one line, and
     the group's folders as they were."""
     modules = {"ddpg": ddpg, "td3": td3, "ddpgpp": ddpgpp}
@@ -275,8 +299,9 @@ def test_checkpoints_at_different_steps_are_refused_as_a_group(td3, tmp_path):
     for seed, stop in ((1, 400), (2, 600)):
         group_run(td3, tmp_path, f"r{seed}", "--total-timesteps", 800, "--seed", seed, "--stop-after-step", stop)
     with pytest.raises(SystemExit) as exit:
-        td3.main([*RESUME, "--total-timesteps", "800", "--num-seeds", "2", "--resume", str(tmp_path / "r{seed}" / "model.pt")])
-    assert "different steps" in exit.value.code and "seed 1: 400" in exit.value.code and "seed 2: 600" in exit.value.code
+        td3.main([*RESUME, "--total-timesteps", "800", "--num-seeds", "2",
+                  "--resume", str(tmp_path / "r{seed}" / "model.pt")])
+    assert all(words in exit.value.code for words in ("different steps", "seed 1: 400", "seed 2: 600"))
 
 
 def test_a_seed_whose_loss_goes_non_finite_ends_alone(ddpg, tmp_path, monkeypatch):
