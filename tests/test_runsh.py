@@ -6,6 +6,7 @@ that runs the tests ($PYTHON), whatever `python` on PATH is."""
 import os
 import shlex
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -362,3 +363,57 @@ def test_bench_prints_every_configuration_and_the_breakdown():
         assert f"batch {batch}: --propensity adds to ddpgpp.py's step: K=1" in result.stdout
     assert "per-seed random streams" in result.stdout and "K=2" in result.stdout.split("per-seed random streams")[1]
     assert "torch.set_flush_denormal(True): td3.py" in result.stdout
+
+
+# The smoke grid's process (Pendulum-v1, ddpgpp, hidden 256, 2 seeds, 2000 steps), sized by hand: the buffer
+# 2 x 2000 rows x 36 bytes; per seed an actor 3-256-256-1 (67073 weights and biases) and two critics 4-256-256-1
+# (67329 each); memory = buffer + 3 x 4 bytes x parameters + a 64 MiB piece, disk = 8 x 4 bytes x parameters + buffer.
+SMOKE_PARAMS = 2 * (67073 + 2 * 67329)
+SMOKE_MEMORY, SMOKE_DISK = 2 * 2000 * 36 + 12 * SMOKE_PARAMS + 2**26, 32 * SMOKE_PARAMS + 2 * 2000 * 36
+
+
+def test_dry_run_prints_each_processes_memory_and_disk(tmp_path):
+    out = run_sh("smoke", "--dry-run", "--output-dir", tmp_path).stdout.splitlines()
+    assert out[0] == f"# peak memory {SMOKE_MEMORY / 1e9:.2f} GB (cpu), checkpoints {SMOKE_DISK / 1e9:.2f} GB of disk"
+    assert "ddpgpp.py" in out[1] and not (tmp_path / "smoke__Pendulum-v1__ddpgpp__s1").exists()
+
+
+@pytest.mark.parametrize("mb, says", [
+    (100, "running 1 processes at once, not 2: each needs up to 0.07 GB of memory, 0.10 GB free"),  # 1 fits in 0.9
+    (200, None),  # both fit
+    (60, "a process of this grid needs 0.07 GB of memory at its peak, over 90 % of the 0.06 GB free: use fewer "
+         "--seeds-per-process, or -- --buffer-size N")])
+def test_a_grid_runs_no_more_processes_at_once_than_fit(tmp_path, mb, says):
+    """Two processes of the smoke grid's size (2 seeds each) at --jobs 2 under a SLURM allocation of `mb` MB."""
+    result = run_sh("smoke", "--seeds", 4, "--seeds-per-process", 2, "--jobs", 2, "--dry-run", "--output-dir", tmp_path,
+                    env={"SLURM_MEM_PER_NODE": str(mb)})
+    notes = [line for line in (result.stdout + result.stderr).splitlines() if line.startswith("run.sh: ")]
+    assert notes == ([] if says is None else [("run.sh: error: " if mb == 60 else "run.sh: ") + says]), notes
+    assert len([line for line in result.stdout.splitlines() if "ddpgpp.py" in line]) == 2  # printed all the same
+
+
+def test_slurm_mem_is_the_largest_tasks_need_and_a_lower_mem_is_refused(tmp_path):
+    need = SMOKE_MEMORY * 12 // 10 // 2**20 + 1024  # MB: its peak + 20 % + 1 GiB
+    script = run_sh("smoke", "--slurm", "--dry-run", "--output-dir", tmp_path).stdout
+    assert f"#SBATCH --mem={need}M" in script.splitlines()
+    assert "#SBATCH --mem=2G" in run_sh("smoke", "--slurm", "--dry-run", "--mem", "2G").stdout.splitlines()
+    refused = run_sh("smoke", "--slurm", "--dry-run", "--mem", "1G", check=False)
+    assert refused.returncode == 1 and refused.stderr.strip() == (
+        f"run.sh: error: --mem 1G is below the {need} MB the largest task needs (its peak memory, plus 20 % and 1 GiB)")
+    assert run_sh("smoke", "--slurm", "--dry-run", "--mem", "lots", check=False).returncode == 1
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or sys.platform != "linux", reason="mounting a tmpfs needs root on Linux")
+def test_a_grid_whose_checkpoints_do_not_fit_on_the_disk_is_refused(tmp_path):
+    """On a 16 MB disk: the smoke grid's two processes need 2 x 13 MB, finished runs included; one fits."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        assert run_sh("smoke", "--seeds", 2, "--seeds-per-process", 2, "--output-dir", disk, "--dry-run").returncode == 0
+        grid = run_sh("smoke", "--seeds", 4, "--seeds-per-process", 2, "--output-dir", disk, check=False)
+        assert grid.returncode == 1 and "run.sh: error: the grid's checkpoints need 0.03 GB more disk" in grid.stderr
+        assert "over 90 % of the 0.02 GB free under" in grid.stderr and not list(disk.iterdir())
+    finally:
+        subprocess.run(["umount", str(disk)])
