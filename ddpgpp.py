@@ -619,7 +619,7 @@ def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
         free, there = free_memory(device), next(p for p in (folders[0], *folders[0].parents) if p.exists())
         disk -= sum(f.stat().st_size for d in folders for f in (d / "buffer").glob("*.npy"))  # a resumed run's chunks
         if args.check_resources and not free:
-            print(f"cannot read the free memory of this machine: the run's {gb(memory)} at its peak are not checked")
+            print(f"cannot read the free memory of this machine: the run's peak of {gb(memory)} is not checked")
         if args.check_resources and free and memory > MARGIN * min(free.values()):
             fail(f"the run needs {gb(memory)} of {'GPU ' * (device.type == 'cuda')}memory at its peak (replay buffers "
                  f"of {len(seeds)} seeds x {rows} rows, networks), over {MARGIN:.0%} of what is free ("
