@@ -39,6 +39,8 @@ Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
               and --propensity at 300k: the first 300k steps of the 1M runs)
   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
   test        the test suite: python -m pytest -n 2 -q [pytest args]
+  policies    RUN_DIR ... OUT_DIR: each run's final policy (its actor and metadata, what --eval-only needs)
+              as OUT_DIR/<run>.pt, small enough to commit
   gpu-check   the CUDA path in about 8 minutes on a GPU machine (tests/gpu_check.py; on a machine without
               CUDA, its CPU half): train, SIGTERM, resume and --eval-only of each file at K=3, the stacked
               update and no host sync on the device, the speed at K=1/8/32 eager, --compile and
@@ -624,6 +626,21 @@ case ${1:-} in
   test) shift; cd "$KIT"; exec "$PY" -m pytest -n 2 -q "$@" ;;
   bench) shift; bench "$@"; exit ;;
   gpu-check) shift; cd "$KIT"; exec "$PY" tests/gpu_check.py "$@" ;;
+  policies) shift; (($# >= 2)) || die "policies takes RUN_DIR ... OUT_DIR"; exec "$PY" - "$@" <<'EOF'
+# each run's final policy, what --eval-only needs (the actor and its metadata; no buffer, critics or optimizer
+# state), as OUT_DIR/<run folder>.pt
+import sys
+from pathlib import Path
+import torch
+*runs, out = map(Path, sys.argv[1:])
+out.mkdir(parents=True, exist_ok=True)
+for run in runs:
+    ckpt = torch.load(run / "model.pt", map_location="cpu", weights_only=False)
+    torch.save({k: ckpt[k] for k in ("algo", "env", "hidden_size", "seed", "obs_dim", "act_dim", "step", "args", "actor")},
+               out / f"{run.name}.pt")
+    print(f"{out / run.name}.pt: {ckpt['algo']}, {ckpt['env']}, seed {ckpt['seed']}, step {ckpt['step']}")
+EOF
+  ;;
 esac
 parse_options "$@"
 build_grid

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from algo_helpers import run_child
+from algo_helpers import read_metrics, run_child
+from conftest import load
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_SH = ROOT / "run.sh"
@@ -417,3 +418,21 @@ def test_a_grid_whose_checkpoints_do_not_fit_on_the_disk_is_refused(tmp_path):
         assert "over 90 % of the 0.02 GB free under" in grid.stderr and not list(disk.iterdir())
     finally:
         subprocess.run(["umount", str(disk)])
+
+
+def test_policies_keep_what_eval_only_needs_and_reproduce_the_logged_return(tmp_path):
+    """./run.sh policies RUN OUT: the final actor and its metadata alone (no buffer, critics, targets or optimizer
+    state), which --eval-only evaluates to the run's logged final return, seeded from the policy's seed."""
+    td3 = load("td3")
+    flags = ["--env", "Pendulum-v1", "--hidden-size", "32", "--batch-size", "32", "--threads", "1", "--eval-episodes", "2"]
+    td3.main([*flags, "--total-timesteps", "600", "--learning-starts", "300", "--seed", "7", "--output-dir",
+              str(tmp_path), "--run-name", "r"])
+    out = run_sh("policies", tmp_path / "r", tmp_path / "policies").stdout
+    policy = tmp_path / "policies" / "r.pt"
+    assert out.strip() == f"{policy}: td3, Pendulum-v1, seed 7, step 600"
+    saved = torch.load(policy, weights_only=False)
+    assert set(saved) == {"algo", "env", "hidden_size", "seed", "obs_dim", "act_dim", "step", "args", "actor"}
+    assert policy.stat().st_size < (tmp_path / "r" / "model.pt").stat().st_size / 4
+    logged = float(read_metrics(tmp_path / "r" / "metrics.csv")[-1]["eval_return"])
+    assert td3.main([*flags, "--eval-only", "--checkpoint", str(policy)])["eval_return"] == pytest.approx(logged, abs=5e-3)
+    assert run_sh("policies", tmp_path / "r", check=False).returncode == 1
