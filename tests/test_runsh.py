@@ -412,7 +412,8 @@ def test_a_grid_whose_checkpoints_do_not_fit_on_the_disk_is_refused(tmp_path):
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(disk)], capture_output=True).returncode:
         pytest.skip("cannot mount a tmpfs here")
     try:
-        assert run_sh("smoke", "--seeds", 2, "--seeds-per-process", 2, "--output-dir", disk, "--dry-run").returncode == 0
+        one = run_sh("smoke", "--seeds", 2, "--seeds-per-process", 2, "--output-dir", disk, "--dry-run")
+        assert "run.sh: " not in one.stdout + one.stderr  # one process's 13 MB fit
         grid = run_sh("smoke", "--seeds", 4, "--seeds-per-process", 2, "--output-dir", disk, check=False)
         assert grid.returncode == 1 and "run.sh: error: the grid's checkpoints need 0.03 GB more disk" in grid.stderr
         assert "over 90 % of the 0.02 GB free under" in grid.stderr and not list(disk.iterdir())
@@ -424,7 +425,8 @@ def test_policies_keep_what_eval_only_needs_and_reproduce_the_logged_return(tmp_
     """./run.sh policies RUN OUT: the final actor and its metadata alone (no buffer, critics, targets or optimizer
     state), which --eval-only evaluates to the run's logged final return, seeded from the policy's seed."""
     td3 = load("td3")
-    flags = ["--env", "Pendulum-v1", "--hidden-size", "32", "--batch-size", "32", "--threads", "1", "--eval-episodes", "2"]
+    flags = ["--env", "Pendulum-v1", "--hidden-size", "32", "--batch-size", "32", "--threads", "1",
+             "--eval-episodes", "2"]
     td3.main([*flags, "--total-timesteps", "600", "--learning-starts", "300", "--seed", "7", "--output-dir",
               str(tmp_path), "--run-name", "r"])
     out = run_sh("policies", tmp_path / "r", tmp_path / "policies").stdout
@@ -434,5 +436,6 @@ def test_policies_keep_what_eval_only_needs_and_reproduce_the_logged_return(tmp_
     assert set(saved) == {"algo", "env", "hidden_size", "seed", "obs_dim", "act_dim", "step", "args", "actor"}
     assert policy.stat().st_size < (tmp_path / "r" / "model.pt").stat().st_size / 4
     logged = float(read_metrics(tmp_path / "r" / "metrics.csv")[-1]["eval_return"])
-    assert td3.main([*flags, "--eval-only", "--checkpoint", str(policy)])["eval_return"] == pytest.approx(logged, abs=5e-3)
+    evaluated = td3.main([*flags, "--eval-only", "--checkpoint", str(policy)])["eval_return"]
+    assert evaluated == pytest.approx(logged, abs=5e-3)
     assert run_sh("policies", tmp_path / "r", check=False).returncode == 1
