@@ -773,7 +773,8 @@ class Runs:
                   else run_dirs(self.args, ["{seed}"] * len(self.seeds))[0] / "model.pt")  # the path with {seed}
         unsaved = [k for k in self.training() if self.args.save_model and self.saved_step[k] != step]
         if unsaved:
-            fail(f"the checkpoint of step {step} could not be written: " + "; ".join(map(self.kept, unsaved))
+            others = f"; the other seeds' are of step {step}" if len(unsaved) < len(self.training()) else ""
+            fail(f"the checkpoint of step {step} could not be written: " + "; ".join(map(self.kept, unsaved)) + others
                  + (" (resume the seeds of each step as a group)" if len(set(self.saved_step)) > 1 else ""))
         if stopped_by:
             raise SystemExit(f"stopped by {stopped_by} at step {step}; logs in {', '.join(map(str, self.dirs))}"

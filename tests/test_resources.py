@@ -317,3 +317,22 @@ def test_a_held_buffer_has_its_pages_written_at_once(ddpg):
     held = ddpg.ReplayBuffer(1, 5_000_000, OBS, ACT, "cpu", hold=True)
     assert resident() - before > 170 * 10**6
     del lazy, held
+
+
+def test_seeds_whose_last_checkpoints_differ_are_named_with_their_steps(ddpgpp, tmp_path, monkeypatch):
+    """Two seeds; seed 2's model.pt of the last step cannot be written: the run exits 1, saying that seed 2 keeps
+    its checkpoint of step 400 while seed 1's is of step 800, and that each step's seeds resume as a group."""
+    real = ddpgpp.save_atomic
+
+    def save_atomic(state, path):
+        if state["seed"] == 2 and state["step"] == 800:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        real(state, path)
+    monkeypatch.setattr(ddpgpp, "save_atomic", save_atomic)
+    message = error_of(ddpgpp, [*FAST, "--total-timesteps", "800", "--checkpoint-every", "400", "--num-seeds", "2",
+                                "--output-dir", str(tmp_path), "--run-name", "r__s{seed}"])
+    assert message == (f"ddpgpp.py: error: the checkpoint of step 800 could not be written: seed 2 keeps its "
+                       f"checkpoint of step 400, {tmp_path / 'r__s2' / 'model.pt'}; the other seeds' are of step 800 "
+                       "(resume the seeds of each step as a group)")
+    steps = [torch.load(tmp_path / f"r__s{s}" / "model.pt", weights_only=False)["step"] for s in (1, 2)]
+    assert steps == [800, 400]
