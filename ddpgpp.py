@@ -181,6 +181,9 @@ def make_env(env_id, seed, render_mode=None):
         fail(f"{env_id} has a {type(space).__name__} action space; these algorithms need a Box")
     if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
         fail(f"{env_id} has an unbounded Box action space; these algorithms need finite low and high")
+    model = getattr(env.unwrapped, "model", None)  # MuJoCo: render from the model's camera that follows the body,
+    if render_mode and model is not None and "track" in [model.camera(i).name for i in range(model.ncam)]:
+        env.unwrapped.mujoco_renderer.camera_id = model.camera("track").id  # (gymnasium 1.4's default one stays put)
     env.reset(seed=seed)
     env.action_space.seed(seed)
     env.observation_space.seed(seed)
@@ -994,7 +997,7 @@ def evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim):
 
 def record_video(actor, env_id, seeds, folders):
     """The first episode of an evaluation of each seed (seeded seed + 100: its return is a logged one) as a GIF in
-    folder/videos, at half the render's size and about 20 frames a second; says why not where it cannot."""
+    folder/videos, at half the render's size, 64 colours and about 20 frames a second; says why not where it cannot."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import imageio.v3 as iio
@@ -1004,7 +1007,7 @@ def record_video(actor, env_id, seeds, folders):
             path.parent.mkdir(exist_ok=True)
             skip = max(1, round(fps / 20))
             frames = np.stack(env.render()[::skip])[:, ::2, ::2]  # every skip-th frame, every 2nd pixel
-            iio.imwrite(path, frames, duration=1000 * skip / fps, loop=0)
+            iio.imwrite(path, frames, duration=1000 * skip / fps, loop=0, bits=6)
             print(f"GIF of an episode of return {episode_return:.2f} written to {path}")
     except Exception as error:  # no EGL/OSMesa renderer on this machine
         print(f"no video: {type(error).__name__}: {error} (needs imageio and MUJOCO_GL=egl or osmesa)")

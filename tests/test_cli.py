@@ -488,8 +488,9 @@ def test_the_same_seed_gives_identical_metrics(case, request, tmp_path):
 
 def test_capture_video_writes_a_gif_of_the_first_evaluation_episode(td3, tmp_path, capsys):
     """--eval-only --capture-video on InvertedPendulum-v4 (short episodes, 1 a step): a looping GIF in the
-    checkpoint's folder, half the render's size, every round(fps / 20)-th frame (the reset's included) of the
-    episode seeded seed + 100, its return the logged one; where no renderer works the run says so in one line."""
+    checkpoint's folder, half the render's size, at most 64 colours a frame, every round(fps / 20)-th frame (the
+    reset's included) of the episode seeded seed + 100, its return the logged one; where no renderer works the run
+    says so in one line."""
     env = gym.make("InvertedPendulum-v4", render_mode="rgb_array")
     fps, skip, size = env.metadata["render_fps"], max(1, round(env.metadata["render_fps"] / 20)), env.unwrapped.height
     flags = ["--env", "InvertedPendulum-v4", *FAST[2:], "--eval-episodes", "1"]
@@ -506,3 +507,26 @@ def test_capture_video_writes_a_gif_of_the_first_evaluation_episode(td3, tmp_pat
     assert f"GIF of an episode of return {logged:.2f} written to {gif}" in out
     assert frames.shape[:3] == (-(-(int(logged) + 1) // skip), size // 2, size // 2)
     assert meta["loop"] == 0 and meta["duration"] == pytest.approx(1000 * skip / fps, abs=10)
+    assert max(len(np.unique(frame.reshape(-1, 3), axis=0)) for frame in frames) <= 64
+
+
+def test_a_mujoco_video_follows_the_body(td3):
+    """Where the MuJoCo model has a tracking camera ("track"), a rendering env (--capture-video) films from it:
+    Hopper-v4 moved 5 m along x is still in view, where gymnasium's default camera shows bare floor."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    env = td3.make_env("Hopper-v4", 0, render_mode="rgb_array").unwrapped
+
+    def body_pixels():  # the hopper's brown: red well above green and blue (the floor is grey, the sky blue-grey)
+        frame = env.render().astype(int)
+        return int(((frame[..., 0] > frame[..., 1] + 40) & (frame[..., 0] > frame[..., 2] + 60)).sum())
+
+    try:
+        at_start = body_pixels()
+    except Exception as error:  # no EGL/OSMesa renderer on this machine
+        pytest.skip(f"no renderer: {type(error).__name__}: {error}")
+    qpos = env.data.qpos.copy()
+    qpos[0] += 5
+    env.set_state(qpos, env.data.qvel.copy())
+    assert at_start > 1000 and body_pixels() > at_start / 2
+    env.mujoco_renderer.camera_id = -1  # gymnasium's default camera
+    assert body_pixels() < at_start / 20
