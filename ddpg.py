@@ -53,9 +53,11 @@ class Args:
     env: str = flag("Hopper-v4", "gymnasium env id with a bounded Box action space (also --env-id)")
     seed: int = flag(1, "seed of the first run: its networks, random streams, envs and action spaces (--eval-only: "
                         "the checkpoint's unless given)", "[0, inf)")
-    num_seeds: int = flag(1, "train seeds --seed .. --seed+K-1 in lockstep in one process, each its own run folder", "[1, inf)")
+    num_seeds: int = flag(1, "train seeds --seed .. --seed+K-1 in lockstep in one process, each its own run folder",
+                          "[1, inf)")
     total_timesteps: int = flag(1_000_000, "environment steps to train for", "[1, inf)")
-    learning_starts: int = flag(1000, "steps of uniform random actions before the first update (burn-in)", "[0, --total-timesteps)")
+    learning_starts: int = flag(1000, "steps of uniform random actions before the first update (burn-in)",
+                                "[0, --total-timesteps)")
     batch_size: int = flag(100, "minibatch size", "[1, --buffer-size]")
     buffer_size: int = flag(1_000_000, "replay buffer capacity in transitions", "[1, inf)")
     learning_rate: float = flag(1e-3, "Adam learning rate of the actor and the critics", "(0, inf)")
@@ -70,15 +72,18 @@ class Args:
     device: str = flag("auto", "auto, cpu, cuda or cuda:N")
     threads: int = flag(0, "torch CPU threads (0: torch's default)", "[0, 1024]")
     check_resources: bool = flag(True, "refuse a run needing over 0.9 of free memory or disk; hold its buffer at once")
-    torch_deterministic: bool = flag(False, "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
+    torch_deterministic: bool = flag(False,
+                                     "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
     output_dir: str = flag("runs", "folder that holds the run folders")
     run_name: str = flag("", "name of each run folder, {seed} filled in (default: env__algo__{seed}__time)")
     exp_name: str = flag("", "experiment this run belongs to, for grouping in plots (default: the algorithm)")
     save_model: bool = flag(True, "write model.pt at the end of the run and when stopped")
     checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: only at the end)", "[0, inf)")
-    save_buffer: bool = flag(True, "keep the replay buffer with the checkpoint, each time only the rows added since the last")
+    save_buffer: bool = flag(True,
+                             "keep the replay buffer with the checkpoint, each time only the rows added since the last")
     resume: str = flag("", "continue the run of this model.pt ({seed} in the path: each seed's), appending to its logs")
-    stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)", "[0, --total-timesteps]")
+    stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)",
+                                "[0, --total-timesteps]")
     checkpoint: str = flag("", "model.pt to load for --eval-only")
     eval_only: bool = flag(False, "evaluate --checkpoint and exit")
     capture_video: bool = flag(False, "write a GIF of one evaluation episode at the end (MuJoCo needs EGL or OSMesa)")
@@ -100,7 +105,8 @@ def parse_args(argv=None):
     for f in dataclasses.fields(Args):
         names = ["--" + f.name.replace("_", "-")] + (["--env-id"] if f.name == "env" else [])
         if f.type is bool:
-            parser.add_argument(*names, action=argparse.BooleanOptionalAction, default=f.default, help=f.metadata["help"])
+            parser.add_argument(*names, action=argparse.BooleanOptionalAction, default=f.default,
+                                help=f.metadata["help"])
         else:
             domain = f" (in {f.metadata['domain']})" if f.metadata["domain"] else ""
             parser.add_argument(*names, type=f.type, default=f.default, help=f.metadata["help"] + domain)
@@ -116,8 +122,10 @@ def fail(message):
 
 def in_domain(value, domain, args):
     """Whether value lies in `domain`, e.g. "[0, 1)" or "[1, --buffer-size]" (nan lies in none)."""
-    ends = [float(getattr(args, end[2:].replace("-", "_")) if end.startswith("--") else end) for end in domain[1:-1].split(", ")]
-    return (ends[0] < value if domain[0] == "(" else ends[0] <= value) and (value < ends[1] if domain[-1] == ")" else value <= ends[1])
+    ends = [float(getattr(args, end[2:].replace("-", "_")) if end.startswith("--") else end)
+            for end in domain[1:-1].split(", ")]
+    return ((ends[0] < value if domain[0] == "(" else ends[0] <= value)
+            and (value < ends[1] if domain[-1] == ")" else value <= ends[1]))
 
 
 def check_args(args):
@@ -133,16 +141,20 @@ def check_args(args):
     combinations = [  # the flags cannot work together when ...
         (last_seed >= 2**32, f"--seed {a.seed}: the seeds it derives (up to seed + num-seeds + 100 + eval-episodes) "
                              "must stay below 2^32, numpy's and gymnasium's limit"),
-        ("/" in a.run_name or a.run_name in (".", ".."), f"--run-name must be a folder name, without /, got {a.run_name!r}"),
+        ("/" in a.run_name or a.run_name in (".", ".."),
+         f"--run-name must be a folder name, without /, got {a.run_name!r}"),
         (a.eval_only and not a.checkpoint, "--eval-only needs --checkpoint PATH"),
         (a.checkpoint and not a.eval_only, "--checkpoint is read by --eval-only; to continue a run, use --resume PATH"),
         (a.eval_only and bool(a.resume), "--eval-only and --resume cannot be combined"),
         (a.eval_only and a.num_seeds > 1, "--eval-only evaluates one checkpoint: use --num-seeds 1"),
-        (a.num_seeds > 1 and a.resume and "{seed}" not in a.resume, "--resume of several seeds needs {seed} in its path"),
-        (a.device.startswith("cuda") and not torch.cuda.is_available(), f"--device {a.device} but CUDA is not available"),
+        (a.num_seeds > 1 and a.resume and "{seed}" not in a.resume,
+         "--resume of several seeds needs {seed} in its path"),
+        (a.device.startswith("cuda") and not torch.cuda.is_available(),
+         f"--device {a.device} but CUDA is not available"),
         (a.device.startswith("cuda:") and torch.cuda.is_available() and int(a.device[5:]) >= torch.cuda.device_count(),
          f"--device {a.device}: this machine has {torch.cuda.device_count()} CUDA device(s)"),
-        (a.cudagraphs and not (a.compile and a.device.startswith("cuda")), "--cudagraphs needs --compile and --device cuda"),
+        (a.cudagraphs and not (a.compile and a.device.startswith("cuda")),
+         "--cudagraphs needs --compile and --device cuda"),
     ]
     for bad, message in combinations:
         if bad:
@@ -193,7 +205,8 @@ def stacked_layers(sizes, rngs, n=None):
     copies = () if n is None else (n,)
     for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
         bound = 1 / math.sqrt(fan_in)
-        uniform = lambda *shape: torch.stack([torch.empty(*copies, *shape, device=g.device).uniform_(-bound, bound, generator=g)
+        uniform = lambda *shape: torch.stack([torch.empty(*copies, *shape, device=g.device)
+                                              .uniform_(-bound, bound, generator=g)
                                               for g in rngs])
         weights.append(nn.Parameter(uniform(fan_in, fan_out)))
         biases.append(nn.Parameter(uniform(1, fan_out)))
@@ -256,7 +269,8 @@ def make_agent(args, obs_dim, act_dim, low, high, rngs):
     critic = Critic(obs_dim, act_dim, args.hidden_size, 1, rngs)
     actor_target, critic_target = (copy_frozen(net) for net in (actor, critic))
     fused = {"fused": True} if rngs[0].device.type in ("cpu", "cuda") else {"foreach": True}
-    return Agent(actor, critic, actor_target, critic_target, torch.optim.Adam(actor.parameters(), lr=args.learning_rate, **fused),
+    return Agent(actor, critic, actor_target, critic_target,
+                 torch.optim.Adam(actor.parameters(), lr=args.learning_rate, **fused),
                  torch.optim.Adam(critic.parameters(), lr=args.learning_rate, **fused))
 
 
@@ -503,7 +517,8 @@ def run_dirs(args, seeds):
 
 def check_paths(args, seeds):
     """The checkpoints the run will read and the folders it will write, checked before any is touched."""
-    reads = [args.checkpoint] if args.eval_only else [args.resume.replace("{seed}", str(s)) for s in seeds] if args.resume else []
+    reads = ([args.checkpoint] if args.eval_only else
+             [args.resume.replace("{seed}", str(s)) for s in seeds] if args.resume else [])
     for path in reads:
         if not Path(path).is_file():
             fail(f"checkpoint {path} {'is not a file' if Path(path).exists() else 'does not exist'}")
@@ -706,7 +721,8 @@ class Runs:
                 self.end(k, f"non-finite {bad[0]} in steps {self.interval_step + 1}-{step}")
         eta = (self.args.total_timesteps - step) / max(sps, 1e-9)
         on = self.training()
-        print(f"{step}/{self.args.total_timesteps} | {sps:.0f} SPS" + (f" x {len(on)} seeds" if len(self.seeds) > 1 else "")
+        print(f"{step}/{self.args.total_timesteps} | {sps:.0f} SPS"
+              + (f" x {len(on)} seeds" if len(self.seeds) > 1 else "")
               + f" | ETA {eta / 60:.0f} min | train return {' '.join(f'{self.last_train[k]:.1f}' for k in on)}"
               f" | eval return {' '.join(f'{self.last_eval[k]:.1f}' for k in on)}", flush=True)
         self.interval_start, self.interval_step = time.time(), step
@@ -912,7 +928,8 @@ def load_checkpoints(args, seeds, obs_dim, act_dim):
     checkpoints = [load_checkpoint(path, args, obs_dim, act_dim, seed) for path, seed in zip(paths, seeds)]
     steps = {ckpt["step"] for ckpt in checkpoints}
     if len(steps) > 1:
-        fail("the checkpoints are at different steps (" + ", ".join(f"seed {s}: {c['step']}" for s, c in zip(seeds, checkpoints))
+        fail("the checkpoints are at different steps ("
+             + ", ".join(f"seed {s}: {c['step']}" for s, c in zip(seeds, checkpoints))
              + "): resume them in groups of one step each")
     step = steps.pop()
     if args.total_timesteps < step:
