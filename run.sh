@@ -636,8 +636,8 @@ import torch
 out.mkdir(parents=True, exist_ok=True)
 for run in runs:
     ckpt = torch.load(run / "model.pt", map_location="cpu", weights_only=False)
-    torch.save({k: ckpt[k] for k in ("algo", "env", "hidden_size", "seed", "obs_dim", "act_dim", "step", "args", "actor")},
-               out / f"{run.name}.pt")
+    keep = ("algo", "env", "hidden_size", "seed", "obs_dim", "act_dim", "step", "args", "actor")
+    torch.save({k: ckpt[k] for k in keep}, out / f"{run.name}.pt")
     print(f"{out / run.name}.pt: {ckpt['algo']}, {ckpt['env']}, seed {ckpt['seed']}, step {ckpt['step']}")
 EOF
   ;;
