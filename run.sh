@@ -4,7 +4,8 @@
 set -euo pipefail
 
 KIT=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
-((BASH_VERSINFO[0] * 100 + BASH_VERSINFO[1] >= 403)) || { echo "run.sh needs bash >= 4.3 (macOS: brew install bash)" >&2; exit 1; }
+((BASH_VERSINFO[0] * 100 + BASH_VERSINFO[1] >= 403)) ||
+  { echo "run.sh needs bash >= 4.3 (macOS: brew install bash)" >&2; exit 1; }
 # The Python that runs the files: $PYTHON, else an active venv's or conda env's, else the checkout's .venv,
 # else python3; as an absolute path, so that SLURM array tasks run the same interpreter
 if [[ -n ${PYTHON:-} ]]; then PY=$PYTHON
@@ -114,14 +115,17 @@ die() { echo "run.sh: error: $*" >&2; exit 1; }
 # ---------------------------------------------------------------------------------------------
 GRIDS="
 table1      10  paper    HalfCheetah Walker2d Hopper Humanoid Ant Swimmer | ddpg td3 ddpgpp
-delay       10  paper    HalfCheetah Hopper | td3:--policy-frequency=1 td3:--policy-frequency=2 td3:--policy-frequency=8 td3:--policy-frequency=16
+delay       10  paper    HalfCheetah Hopper | td3:--policy-frequency=1 td3:--policy-frequency=2
+delay       10  paper    HalfCheetah Hopper | td3:--policy-frequency=8 td3:--policy-frequency=16
 propensity  10  paper    Humanoid | td3 ddpgpp ddpgpp:--propensity
 adroit      10  3000000  AdroitHandDoor-v1 | td3 ddpgpp
-ablation    10  paper    Hopper | ddpgpp ddpgpp:--policy-frequency=2 ddpgpp:--policy-noise=0.2 ddpgpp:--no-actor-min-q ddpgpp:--propensity
+ablation    10  paper    Hopper | ddpgpp ddpgpp:--policy-frequency=2 ddpgpp:--policy-noise=0.2
+ablation    10  paper    Hopper | ddpgpp:--no-actor-min-q ddpgpp:--propensity
 quick       3   100000   Hopper HalfCheetah | ddpg td3 ddpgpp
 quick       3   100000   Hopper | ddpgpp:--propensity
 mid         3   300000   HalfCheetah Walker2d | ddpg td3 ddpgpp
-mid         3   100000   HalfCheetah | ddpgpp:--learning-rate=1e-3 ddpgpp:--exploration-noise=0.1 ddpgpp:--learning-rate=1e-3,--exploration-noise=0.1
+mid         3   100000   HalfCheetah | ddpgpp:--learning-rate=1e-3 ddpgpp:--exploration-noise=0.1
+mid         3   100000   HalfCheetah | ddpgpp:--learning-rate=1e-3,--exploration-noise=0.1
 hopper      3   1000000  Hopper | ddpgpp:--propensity td3 ddpgpp
 hopper      3   300000   Hopper | ddpgpp:--policy-frequency=2 ddpgpp:--policy-noise=0.2 ddpgpp:--no-actor-min-q
 smoke       2   2000     Pendulum-v1 | ddpgpp
@@ -141,12 +145,14 @@ parse_options() {
   while (($#)); do
     case $1 in
       -h|--help) usage; exit 0 ;;
-      --seeds|--steps|--env|--env-version|--jobs|--seeds-per-process|--output-dir|--partition|--time|--mem|--account|--cpus-per-task)
+      --seeds|--steps|--env|--env-version|--jobs|--seeds-per-process|--output-dir|--partition|--time|--mem|--account\
+      |--cpus-per-task)
         (($# >= 2)) || die "$1 needs a value"
         case $1 in
           --seeds) SEEDS=$2 ;; --steps) STEPS=$2 ;; --env) ENV_ID=$2 ;; --env-version) ENV_VERSION=$2 ;;
-          --jobs) JOBS=$2 JOBS_SET=1 ;; --seeds-per-process) PACK=$2 ;; --output-dir) OUT=$2 ;; --partition) PARTITION=$2 ;;
-          --time) TIME=$2 ;; --mem) MEM=$2 ;; --account) ACCOUNT=$2 ;; --cpus-per-task) CPUS=$2 ;;
+          --jobs) JOBS=$2 JOBS_SET=1 ;; --seeds-per-process) PACK=$2 ;; --output-dir) OUT=$2 ;;
+          --partition) PARTITION=$2 ;; --time) TIME=$2 ;; --mem) MEM=$2 ;; --account) ACCOUNT=$2 ;;
+          --cpus-per-task) CPUS=$2 ;;
         esac
         shift ;;
       --dry-run) DRY_RUN=1 ;;
@@ -160,7 +166,8 @@ parse_options() {
   [[ -n $EXPERIMENT ]] || { usage >&2; exit 1; }
   local n
   for n in "$SEEDS" "$STEPS" "$JOBS" "$PACK" "$CPUS"; do
-    [[ -z $n || $n =~ ^[1-9][0-9]*$ ]] || die "--seeds, --steps, --jobs, --seeds-per-process and --cpus-per-task take positive integers, got $n"
+    [[ -z $n || $n =~ ^[1-9][0-9]*$ ]] ||
+      die "--seeds, --steps, --jobs, --seeds-per-process and --cpus-per-task take positive integers, got $n"
   done
   [[ $ENV_VERSION == 4 || $ENV_VERSION == 5 ]] || die "--env-version must be 4 or 5, got $ENV_VERSION"
   grep -q "^$EXPERIMENT " <<<"$GRIDS" || die "unknown experiment $EXPERIMENT (see --help)"
@@ -280,9 +287,9 @@ fit_jobs() {
   local i device name free largest fits total=0 held=0
   [[ -n $PLANNED ]] || return 0
   for i in "${!DISKS[@]}"; do total=$((total + DISKS[i])) held=$((held + HELD[i])); done
-  ((total - held <= FREE_DISK * 9 / 10)) || die "the grid's checkpoints need $(gb $((total - held))) more disk (model.pt and \
-replay buffer chunks of ${#TEMPLATES[@]} processes, finished ones included), over 90 % of the $(gb "$FREE_DISK") free under \
-$OUT: use --output-dir on a larger disk, fewer --seeds, or -- --no-save-buffer"
+  ((total - held <= FREE_DISK * 9 / 10)) || die "the grid's checkpoints need $(gb $((total - held))) more disk \
+(model.pt and replay buffer chunks of ${#TEMPLATES[@]} processes, finished ones included), over 90 % of the \
+$(gb "$FREE_DISK") free under $OUT: use --output-dir on a larger disk, fewer --seeds, or -- --no-save-buffer"
   for device in cpu cuda; do
     largest=0
     for i in "${!MEMS[@]}"; do [[ ${DEVICES[i]} == "$device" ]] && ((MEMS[i] > largest)) && largest=${MEMS[i]}; done
@@ -294,7 +301,8 @@ $OUT: use --output-dir on a larger disk, fewer --seeds, or -- --no-save-buffer"
     ((fits > 0)) || die "a process of this grid needs $(gb "$largest") of $name at its peak, over 90 % of the \
 $(gb "$free") free: use fewer --seeds-per-process, or -- --buffer-size N"
     if ((fits < JOBS)); then
-      echo "run.sh: running $fits processes at once, not $JOBS: each needs up to $(gb "$largest") of $name, $(gb "$free") free"
+      echo "run.sh: running $fits processes at once, not $JOBS: each needs up to $(gb "$largest") of $name, \
+$(gb "$free") free"
       JOBS=$fits
     fi
   done
@@ -339,7 +347,8 @@ launch_pack() {
   if ((${#resumes[@]} > 1)); then  # seeds resume together only from checkpoints at one step
     for i in "${resumes[@]}"; do at+=("${template//\{seed\}/$((first + i))}/model.pt"); done
     read -ra at < <("$1" -c 'import sys, torch
-print(*(torch.load(p, map_location="cpu", weights_only=False)["step"] for p in sys.argv[1:]))' "${at[@]}" 2>/dev/null) || true
+print(*(torch.load(p, map_location="cpu", weights_only=False)["step"] for p in sys.argv[1:]))' \
+      "${at[@]}" 2>/dev/null) || true
     for i in "${!resumes[@]}"; do states[resumes[i]]=resume@${at[i]:-$i}; done
   fi
   trap 'stopping=1; [[ -n ${child:-} ]] && kill -TERM "$child" 2>/dev/null' TERM
@@ -353,7 +362,9 @@ print(*(torch.load(p, map_location="cpu", weights_only=False)["step"] for p in s
       printf '%q ' "${group[@]}"; echo; continue
     fi
     logs=()
-    for ((dir = first + i; dir < first + j; dir++)); do mkdir -p "${template//\{seed\}/$dir}"; logs+=("${template//\{seed\}/$dir}/run.log"); done
+    for ((dir = first + i; dir < first + j; dir++)); do
+      mkdir -p "${template//\{seed\}/$dir}"; logs+=("${template//\{seed\}/$dir}/run.log")
+    done
     "${group[@]}" > >(tee -ia "${logs[@]}" >/dev/null) 2>&1 &
     child=$!
     wait "$child" && rc=0 || rc=$?
@@ -372,7 +383,8 @@ print_grid() {
   (fit_jobs) || true  # (says what a run would refuse, and prints the grid all the same)
   for i in "${!TEMPLATES[@]}"; do
     eval "cmd=(${CMDS[i]})"
-    [[ -z $PLANNED ]] || echo "# peak memory $(gb "${MEMS[i]}") (${DEVICES[i]}), checkpoints $(gb "${DISKS[i]}") of disk"
+    [[ -z $PLANNED ]] ||
+      echo "# peak memory $(gb "${MEMS[i]}") (${DEVICES[i]}), checkpoints $(gb "${DISKS[i]}") of disk"
     launch_pack "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}" "${cmd[@]}"
   done
 }
@@ -380,7 +392,9 @@ print_grid() {
 # unfinished TOTAL TEMPLATE FIRST COUNT: how many of these seeds are not finished
 unfinished() {
   local n=0 seed
-  for ((seed = $3; seed < $3 + $4; seed++)); do [[ $(run_state "${2//\{seed\}/$seed}" "$1") == finished ]] || n=$((n + 1)); done
+  for ((seed = $3; seed < $3 + $4; seed++)); do
+    [[ $(run_state "${2//\{seed\}/$seed}" "$1") == finished ]] || n=$((n + 1))
+  done
   echo "$n"
 }
 
@@ -400,10 +414,12 @@ run_local() {
     eval "cmd=(${CMDS[i]})"
     (launch_pack "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}" "${cmd[@]}" >/dev/null) &
     pids+=($!) running=$((running + 1)) ran=$((ran + todo))
-    echo "[$((i + 1))/$n] $(date +%H:%M:%S) ${TEMPLATES[i]}, seeds ${FIRSTS[i]}-$((FIRSTS[i] + COUNTS[i] - 1)): $todo to run (log: run.log)"
+    echo "[$((i + 1))/$n] $(date +%H:%M:%S) ${TEMPLATES[i]}, seeds ${FIRSTS[i]}-$((FIRSTS[i] + COUNTS[i] - 1)):" \
+      "$todo to run (log: run.log)"
   done
   while ((running > 0)); do wait -n || failed=$((failed + 1)); running=$((running - 1)); done
-  echo "$EXPERIMENT: $seeds runs in $n processes: $((seeds - ran)) finished before, $ran started, $failed processes failed or stopped (see their run.log)"
+  echo "$EXPERIMENT: $seeds runs in $n processes: $((seeds - ran)) finished before, $ran started," \
+    "$failed processes failed or stopped (see their run.log)"
   ((failed == 0))
 }
 
@@ -417,8 +433,11 @@ slurm_mem() {
   [[ -n $MEM ]] || { echo "${need}M"; return; }
   n=${MEM%[KkMmGgTt]} unit=${MEM#"$n"}
   [[ $n =~ ^[0-9]+$ ]] || die "--mem takes a number of MB, or one with K, M, G or T (SLURM's form), got $MEM"
-  case ${unit^^} in K) given=$((n / 1024)) ;; ""|M) given=$n ;; G) given=$((n * 1024)) ;; T) given=$((n * 2**20)) ;; esac
-  ((given >= need)) || die "--mem $MEM is below the ${need} MB the largest task needs (its peak memory, plus 20 % and 1 GiB)"
+  case ${unit^^} in
+    K) given=$((n / 1024)) ;; ""|M) given=$n ;; G) given=$((n * 1024)) ;; T) given=$((n * 2**20)) ;;
+  esac
+  ((given >= need)) ||
+    die "--mem $MEM is below the ${need} MB the largest task needs (its peak memory, plus 20 % and 1 GiB)"
   echo "$MEM"
 }
 
@@ -442,7 +461,8 @@ slurm_script() {
   # shellcheck disable=SC2016  # expanded by the array task
   echo 'case $SLURM_ARRAY_TASK_ID in'
   for i in "${!TEMPLATES[@]}"; do
-    echo "  $i) launch_pack $(printf '%q %q %q %q' "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}") ${CMDS[i]};;"
+    printf '  %s) launch_pack %q %q %q %q %s;;\n' "$i" "${TOTALS[i]}" "${TEMPLATES[i]}" "${FIRSTS[i]}" "${COUNTS[i]}" \
+      "${CMDS[i]}"
   done
   # shellcheck disable=SC2016
   echo '  *) echo "no run for array task $SLURM_ARRAY_TASK_ID" >&2; exit 1 ;;'
@@ -466,10 +486,12 @@ bench() {
   while (($#)); do
     case $1 in
       --env|--rounds|--steps|--learning-starts|--ks|--batches|--cleanrl) (($# >= 2)) || die "$1 needs a value" ;;&
-      --env) env=$2; shift ;; --rounds) rounds=$2; shift ;; --steps) steps=$2; shift ;; --learning-starts) starts=$2; shift ;;
-      --ks) ks=$2; shift ;; --batches) batches=$2; shift ;; --cleanrl) cleanrl=$2; shift ;;
+      --env) env=$2; shift ;; --rounds) rounds=$2; shift ;; --steps) steps=$2; shift ;;
+      --learning-starts) starts=$2; shift ;; --ks) ks=$2; shift ;; --batches) batches=$2; shift ;;
+      --cleanrl) cleanrl=$2; shift ;;
       --) shift; break ;;
-      *) die "bench takes --env ENV --rounds N --steps N --learning-starts N --ks 'K ...' --batches 'B ...' --cleanrl DIR [-- flags for every run], got $1" ;;
+      *) die "bench takes --env ENV --rounds N --steps N --learning-starts N --ks 'K ...' --batches 'B ...'" \
+           "--cleanrl DIR [-- flags for every run], got $1" ;;
     esac
     shift
   done
@@ -510,7 +532,8 @@ def seed_sps(name, flags, k, out):
     in a run of steps/K steps (at least 100), the first row and the last (which holds the final evaluation)
     left out."""
     n = max(100, steps // k)
-    rows = [r for r in train(name, flags + ["--num-seeds", str(k)], starts + n, out, max(n // 6, 1)) if int(r["step"]) > starts]
+    rows = train(name, flags + ["--num-seeds", str(k)], starts + n, out, max(n // 6, 1))
+    rows = [r for r in rows if int(r["step"]) > starts]
     return k * statistics.median(float(r["sps"]) for r in rows[1:-1] or rows)
 
 
@@ -522,8 +545,9 @@ def cleanrl_sps(batch):
         with tempfile.TemporaryDirectory() as cwd:
             t = time.perf_counter()
             subprocess.run([f"{cleanrl}/.venv/bin/python", f"{cleanrl}/td3_continuous_action.py", "--env-id", env,
-                            "--total-timesteps", str(starts + n), "--learning-starts", str(starts), "--batch-size", batch,
-                            "--no-cuda"], cwd=cwd, env={**os.environ, "PYTHONPATH": cleanrl}, check=True, capture_output=True)
+                            "--total-timesteps", str(starts + n), "--learning-starts", str(starts),
+                            "--batch-size", batch, "--no-cuda"],
+                           cwd=cwd, env={**os.environ, "PYTHONPATH": cleanrl}, check=True, capture_output=True)
             times.append(time.perf_counter() - t)
     return 2 * steps / (times[1] - times[0])
 
@@ -540,14 +564,17 @@ def flush_ab(on, out):
     return statistics.median(float(r["sps"]) for r in rows[:-1] if int(r["step"]) > starts + steps)
 
 
-FILES = [("ddpg", [], "ddpg.py"), ("td3", [], "td3.py"), ("ddpgpp", [], "ddpgpp.py"), ("ddpgpp", ["--propensity"], "ddpgpp.py --propensity")]
-configs = [(name, flags + ["--batch-size", b], label, b, k) for b in batches for name, flags, label in FILES for k in ks]
+FILES = [("ddpg", [], "ddpg.py"), ("td3", [], "td3.py"), ("ddpgpp", [], "ddpgpp.py"),
+         ("ddpgpp", ["--propensity"], "ddpgpp.py --propensity")]
+configs = [(name, flags + ["--batch-size", b], label, b, k)
+           for b in batches for name, flags, label in FILES for k in ks]
 sps, denormal, clean = {(label, b, k): [] for _, _, label, b, k in configs}, {True: [], False: []}, []
 with tempfile.TemporaryDirectory() as out:
     for i in range(rounds):  # round-robin, so that the machine's drift reaches every configuration alike
         for name, flags, label, b, k in configs:
             sps[label, b, k].append(seed_sps(name, flags, k, out))
-            print(f"round {i + 1}/{rounds}: {label} batch {b} K={k}: {sps[label, b, k][-1]:.0f} seed-steps/s", file=sys.stderr)
+            print(f"round {i + 1}/{rounds}: {label} batch {b} K={k}: {sps[label, b, k][-1]:.0f} seed-steps/s",
+                  file=sys.stderr)
         for on in (True, False):
             denormal[on].append(flush_ab(on, out))
         if cleanrl:
@@ -610,12 +637,14 @@ for k in ks:
                 f"{100 * times[0] / step:.1f} % of td3.py's step)")
 print("per-seed random streams, a step's draws (indices, exploration and target noise, batch 100): " + "; ".join(line))
 on, off = statistics.median(denormal[True]), statistics.median(denormal[False])
-print(f"torch.set_flush_denormal(True): td3.py batch 100, one seed, steps {starts + steps}-{starts + 2 * steps}: {on:.0f} SPS against {off:.0f} "
-      f"without ({on / off:.2f}x; by round: {', '.join(f'{a / b:.2f}' for a, b in zip(denormal[True], denormal[False]))})")
+by_round = ", ".join(f"{a / b:.2f}" for a, b in zip(denormal[True], denormal[False]))
+print(f"torch.set_flush_denormal(True): td3.py batch 100, one seed, steps {starts + steps}-{starts + 2 * steps}: "
+      f"{on:.0f} SPS against {off:.0f} without ({on / off:.2f}x; by round: {by_round})")
 if cleanrl:
     c, best = statistics.median(clean), max(ks, key=lambda k: med["td3.py", "100", k])
-    print(f"CleanRL td3_continuous_action.py ({cleanrl}), batch 100, one seed: {c:.0f} SPS ({min(clean):.0f}-{max(clean):.0f}); "
-          f"td3.py {med['td3.py', '100', ks[0]] / c:.2f}x at K={ks[0]}, {med['td3.py', '100', best] / c:.2f}x at K={best} (seed-steps)")
+    print(f"CleanRL td3_continuous_action.py ({cleanrl}), batch 100, one seed: {c:.0f} SPS "
+          f"({min(clean):.0f}-{max(clean):.0f}); td3.py {med['td3.py', '100', ks[0]] / c:.2f}x at K={ks[0]}, "
+          f"{med['td3.py', '100', best] / c:.2f}x at K={best} (seed-steps)")
 EOF
 }
 
