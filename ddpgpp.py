@@ -987,8 +987,8 @@ def load_checkpoints(args, seeds, obs_dim, act_dim):
              + ", ".join(f"seed {s}: {c['step']}" for s, c in zip(seeds, checkpoints))
              + "): resume them in groups of one step each")
     step = steps.pop()
-    if args.total_timesteps <= step:
-        fail(f"--total-timesteps ({args.total_timesteps}) must be after the checkpoint's step ({step}): it ends there")
+    if args.total_timesteps < step:
+        fail(f"--total-timesteps ({args.total_timesteps}) is below the checkpoint's step ({step})")
     if 0 < args.stop_after_step <= step:
         fail(f"--stop-after-step ({args.stop_after_step}) must be after the checkpoint's step ({step})")
     for path, ckpt in zip(paths, checkpoints):

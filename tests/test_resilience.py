@@ -325,12 +325,10 @@ def test_resume_refuses_a_checkpoint_of_another_env_network_or_seed(td3, stopped
 
 
 @pytest.mark.parametrize("flags, words", [(["--total-timesteps", 600],
-                                           "--total-timesteps (600) must be after the checkpoint's step (700)"),
-                                          (["--total-timesteps", 700],
-                                           "--total-timesteps (700) must be after the checkpoint's step (700)"),
+                                           "--total-timesteps (600) is below the checkpoint's step (700)"),
                                           (["--total-timesteps", 1000, "--stop-after-step", 700],
                                            "--stop-after-step (700) must be after the checkpoint's step (700)")],
-                         ids=["total-below-the-step", "total-at-the-step", "stop-at-the-step"])
+                         ids=["total-below-the-step", "stop-at-the-step"])
 def test_resume_refuses_a_budget_that_ends_at_or_before_the_checkpoints_step(td3, stopped, flags, words):
     assert words in refusal(td3, stopped, *flags)
 
