@@ -9,7 +9,7 @@ from conftest import ROOT, load
 
 POLICIES = ROOT / "results" / "policies"
 # One 1M-step policy per method whose runs have finished and been committed
-COMMITTED = ["hopper__Hopper-v4__td3__s3", "hopper__Hopper-v4__ddpgpp__propensity__s3"]
+COMMITTED = ["hopper__Hopper-v4__td3__s3", "hopper__Hopper-v4__ddpgpp__propensity__s3", "hopper__Hopper-v4__ddpgpp__s3"]
 
 
 @pytest.mark.parametrize("name", COMMITTED)
