@@ -37,7 +37,8 @@ Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
   hopper      the README's first command at the budget CleanRL publishes: Hopper at 1M steps, 3 seeds,
               ddpgpp --propensity, td3, ddpgpp; and DDPG++'s ablation at 300k, one TD3 ingredient put
               back at a time: --policy-frequency 2, --policy-noise 0.2, --no-actor-min-q (plain ddpgpp
-              and --propensity at 300k: the first 300k steps of the 1M runs)
+              and --propensity at 300k: the first 300k steps of the 1M runs); and a diagnostic arm at 300k,
+              ddpgpp with TD3's learning rate (1e-3)
   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
   test        the test suite: python -m pytest -n 2 -q [pytest args]
   policies    RUN_DIR ... OUT_DIR: each run's final policy (its actor and metadata, what --eval-only needs)
@@ -128,6 +129,7 @@ mid         3   100000   HalfCheetah | ddpgpp:--learning-rate=1e-3 ddpgpp:--expl
 mid         3   100000   HalfCheetah | ddpgpp:--learning-rate=1e-3,--exploration-noise=0.1
 hopper      3   1000000  Hopper | ddpgpp:--propensity td3 ddpgpp
 hopper      3   300000   Hopper | ddpgpp:--policy-frequency=2 ddpgpp:--policy-noise=0.2 ddpgpp:--no-actor-min-q
+hopper      3   300000   Hopper | ddpgpp:--learning-rate=1e-3
 smoke       2   2000     Pendulum-v1 | ddpgpp
 "
 
