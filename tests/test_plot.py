@@ -250,8 +250,8 @@ def test_tables_per_budget(two_budgets, tmp_path):
     # training over 900 < step <= 1000 (the rows at 1500 to 2000 left out): 175, 400, 600; 150, 250; 60, 25, 45.5
     assert cheetah[3] == ("| HalfCheetah-v4 | 1000 | 391.7 ± 173.6 (n=3): 175, 400, 600 † | "
                           "200.0 ± 50.0 (n=2): 150, 250 † | 43.5 ± 14.4 (n=3): 60.0, 25.0, 45.5 |")
-    footnote = ("† the first 1000 steps of the longer runs: their rows of metrics.csv up to step 1000 (same flags and "
-                "code as a run of 1000 steps")
+    footnote = ("† the first 1000 steps of the longer runs: their rows of metrics.csv up to step 1000 (same flags "
+                "and code as a run of 1000 steps")
     assert md.count(footnote) == 2 and "† the first 2000" not in md
     assert md.index(footnote) > md.index("## Final evaluation return, 1000 steps")
     # notes: the unfinished run, and the missing seed per budget
