@@ -53,6 +53,11 @@ PAPER_RETURN = {
     ("Humanoid", "ddpgpp propensity"): 6384,
 }
 PAPER_SUCCESS = {("AdroitHandDoor", "td3"): 0, ("AdroitHandDoor", "ddpgpp"): 34}
+# CleanRL's published TD3 at 1M steps (3 seeds, training return, mean ± std; its settings: lr 3e-4, batch 256, 25k
+# random steps): beside the training return of the rows of that budget only
+CLEANRL_BUDGET = 1000000
+CLEANRL_TRAIN = {("Hopper", "td3"): "3135 ± 360", ("HalfCheetah", "td3"): "9583 ± 126",
+                 ("Walker2d", "td3"): "4058 ± 659"}
 # Pages that take in other experiments' runs: experiment -> the budget, envs and methods of its page, and
 # the envs whose runs come from another experiment (env -> that experiment); its own runs all count
 COVERS = {"mujoco1m": {"budget": 1000000, "envs": ("HalfCheetah-v4", "Walker2d-v4", "Hopper-v4"),
@@ -329,22 +334,24 @@ def summary(values, scale=1.0, decimals=None, ci=False):
     return f"{values.mean():.{mean_places}f} ± {values.std():.{mean_places}f}{bounds} (n={len(values)}): {each}"
 
 
-def table(title, text, envs, labels, cells, paper=None, footnote=None):
-    """A markdown table: one row per env, one column per method, the paper's number next to it;
-    `footnote` under it where a cell has a dagger."""
+def table(title, text, envs, labels, cells, paper=None, footnote=None, source="paper", budget=None):
+    """A markdown table: one row per env, one column per method, the number of `source` (the paper's, by
+    default) next to it, on the rows of `budget` steps only where one is given; `footnote` under it where a cell
+    has a dagger."""
     paper = paper or {}
+    quoted = lambda env, label: (base(env), label) in paper and budget in (None, envs[env])
     columns = []
     for label in labels:
         columns.append(label)
-        if any((base(env), label) in paper for env in envs):
-            columns.append(f"paper ({label})")
+        if any(quoted(env, label) for env in envs):
+            columns.append(f"{source} ({label})")
     rows = []
     for env, steps in envs.items():
         row = []
         for label in labels:
             row.append(cells(env, label))
-            if f"paper ({label})" in columns:
-                row.append(str(paper.get((base(env), label), "")))
+            if f"{source} ({label})" in columns:
+                row.append(str(paper[base(env), label]) if quoted(env, label) else "")
         rows.append(f"| {env} | {steps} | " + " | ".join(row) + " |")
     lines = section(title, text, ["env", "steps"] + columns, rows)
     if footnote and any("†" in row for row in rows):
@@ -456,9 +463,9 @@ def tables(runs, envs, budget=None, ranked=False):
             return values + " †" if values != "–" and any(r["cut"] for r in here) else values
         return text
 
-    def scored(title, text, value, scale=1.0, paper=None):
+    def scored(title, text, value, scale=1.0, paper=None, **source):
         """A score's table, cells with their bootstrap intervals where ranked, then its pairs and aggregate."""
-        lines = table(title, text, envs, labels, cell(value, scale, ci=ranked), paper, footnote)
+        lines = table(title, text, envs, labels, cell(value, scale, ci=ranked), paper, footnote, **source)
         if not ranked:
             return lines
         values = {key: [v * scale for v in map(value, here) if not math.isnan(v)] for key, here in done.items()}
@@ -471,7 +478,10 @@ def tables(runs, envs, budget=None, ranked=False):
                    lambda r: final(r, "eval_return"), paper=PAPER_RETURN)
     lines += scored(f"Training return, last 10 % of steps{at}",
                     "Mean return of the training episodes (with exploration noise) that ended in the last 10 % of "
-                    "steps, rows weighted by train_episodes: what CleanRL reports.", late_train_return)
+                    "steps, rows weighted by train_episodes: what CleanRL reports."
+                    + (f" CleanRL: its published TD3 at {CLEANRL_BUDGET} steps (3 seeds, mean ± std; lr 3e-4, batch "
+                       "256, 25k random steps)." if CLEANRL_BUDGET in envs.values() else ""),
+                    late_train_return, paper=CLEANRL_TRAIN, source="CleanRL", budget=CLEANRL_BUDGET)
     if any(not math.isnan(wall_minutes(r)) for here in cells.values() for r in here):
         lines += table(f"Training wall time (minutes){at}",
                        "The time column of metrics.csv (seconds since the run's process started) summed over the "

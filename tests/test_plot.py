@@ -238,6 +238,24 @@ def two_budgets(tmp_path):
     return runs
 
 
+def test_cleanrls_td3_stands_beside_the_training_return_of_its_budget_only(two_budgets):
+    """CleanRL's published TD3 training return: a column beside td3's in the training-return table of the rows of
+    its budget (here the fixture's 2000 steps stand for its 1M), in no table of another budget, in no eval table."""
+    plot_module = load_plot()
+    plot_module.CLEANRL_BUDGET = 2000
+    runs, _ = plot_module.load_runs(two_budgets)
+    lines = plot_module.report("mid", plot_module.runs_of("mid", runs), two_budgets)[0].splitlines()
+    tables = {title: lines[i + 4:] for i, title in enumerate(lines) if title.startswith("## ")}
+    header = lambda title: tables[title][0]
+    assert header("## Training return, last 10 % of steps, 2000 steps") == (
+        "| env | steps | td3 | CleanRL (td3) | ddpgpp |")
+    cheetah, walker = tables["## Training return, last 10 % of steps, 2000 steps"][2:4]
+    assert cheetah.split(" | ")[3] == "9583 ± 126" and walker.split(" | ")[3] == "4058 ± 659", (cheetah, walker)
+    assert "CleanRL" not in header("## Training return, last 10 % of steps, 1000 steps")
+    assert "CleanRL" not in header("## Final evaluation return, 2000 steps")
+    assert "CleanRL: its published TD3 at 2000 steps" in "\n".join(lines)
+
+
 def test_tables_per_budget(two_budgets, tmp_path):
     out = tmp_path / "results"
     stdout = plot("--runs", two_budgets, "--out", out, "mid", block=NEITHER).stdout
