@@ -1102,7 +1102,8 @@ def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
 # Signals: Ctrl-C and SIGTERM end the run at the end of a step, with a checkpoint.
 class StopOnSignal:
     """SIGINT / SIGTERM ask the loop to finish its step, log and checkpoint; a second Ctrl-C exits at once (a
-    repeated SIGTERM does not: a scheduler may send it to the process and its group both)."""
+    repeated SIGTERM does not: a scheduler may send it to the process and its group both). An exception out of the
+    loop lets go of the run folders (for a caller of main() that goes on)."""
 
     def __enter__(self):
         self.signal, self.previous = None, {s: signal.signal(s, self.handle) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -1115,9 +1116,11 @@ class StopOnSignal:
         elif signum == signal.SIGINT:
             raise KeyboardInterrupt
 
-    def __exit__(self, *exc):
+    def __exit__(self, error, *_):
         for s, handler in self.previous.items():
             signal.signal(s, handler)
+        if error is not None:
+            release([path.parent for path in HELD])
 
 
 # --eval-only and video.

@@ -466,6 +466,22 @@ def test_a_run_folder_has_one_writer_at_a_time(td3, tmp_path):
     assert len(steps) > 1 and steps == sorted(set(steps))
 
 
+def test_an_error_inside_the_loop_lets_go_of_the_run_folders(ddpgpp, tmp_path, monkeypatch):
+    """An exception that is not a refusal (here from the update) ends an in-process main() with it, and its run
+    folders are let go: another holder can take their .lock at once (before: held until the process exited)."""
+    import fcntl
+
+    def update(*args):
+        raise RuntimeError("an update that fails")
+    monkeypatch.setattr(ddpgpp, "update", update)
+    with pytest.raises(RuntimeError, match="an update that fails"):
+        train(ddpgpp, "--total-timesteps", 600, "--num-seeds", 2, "--output-dir", tmp_path, "--run-name", "r{seed}")
+    assert ddpgpp.HELD == {}
+    for seed in (1, 2):
+        with open(tmp_path / f"r{seed}" / ".lock", "a+") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises BlockingIOError where still held
+
+
 def test_a_folder_another_process_holds_is_refused_untouched(ddpg, tmp_path):
     """A finished run's folder whose .lock another process holds (here the test): a --resume that extends it is
     refused in one line that names the holder, before it changes a byte there."""
