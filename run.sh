@@ -37,7 +37,8 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 #: Other commands: test (python -m pytest -n 2 -q [pytest args]); policies (each run's final policy, what
 #: --eval-only needs, as OUT_DIR/<run>.pt, small enough to commit); gpu-check (the CUDA path in about 8 minutes,
 #: tests/gpu_check.py; without CUDA its CPU half); bench (seed-steps per second of each file at K = 1 2 4 8 16
-#: seeds in one process, tools/bench.py: --env --rounds --steps --learning-starts --ks --batches --cleanrl DIR).
+#: seeds in one process, tools/bench.py: --env --rounds --steps --learning-starts --ks --batches --cleanrl DIR
+#: --against DIR, the files of another checkout timed in the same rounds).
 #: Per-env settings (Appendix A): learning starts 10000 for HalfCheetah and Ant, else 1000; learning rate 1e-4
 #: for Humanoid; 3M steps for Hopper, 10M for the rest. Every run gets learning starts min(paper, steps/10),
 #: --eval-every min(5000, steps/10), --log-every min(1000, eval every), --checkpoint-every min(10000, steps/10).

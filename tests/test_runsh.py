@@ -6,6 +6,7 @@ that runs the tests ($PYTHON), whatever `python` on PATH is."""
 import contextlib
 import fcntl
 import json
+import math
 import os
 import re
 import shlex
@@ -346,6 +347,9 @@ def test_help_test_bench_and_errors(fake_kit, tmp_path):
         assert word in text
     bench = run_sh("bench", "--bogus", check=False)
     assert bench.returncode == 1 and "bench takes" in bench.stderr
+    bench = run_sh("bench", "--against", tmp_path, check=False)  # a folder without the kit's files
+    assert bench.returncode == 1 and bench.stderr.strip().endswith(
+        f"got --against '{tmp_path}', a folder without the kit's ddpg.py, td3.py and ddpgpp.py"), bench.stderr
     run_sh("test", "-k", "x", script=fake_kit / "run.sh", env={"OUT_ARGS": str(tmp_path / "args"),
                                                                 "PYTHON": str(fake_kit / ".venv" / "bin" / "python")})
     assert (tmp_path / "args" / "test").read_text().split() == ["-m", "pytest", "-n", "2", "-q", "-k", "x"]
@@ -384,6 +388,24 @@ def test_bench_prints_every_configuration_and_the_breakdown():
         assert f"batch {batch}: --propensity adds to ddpgpp.py's step: K=1" in result.stdout
     assert "per-seed random streams" in result.stdout and "K=2" in result.stdout.split("per-seed random streams")[1]
     assert "torch.set_flush_denormal(True): td3.py" in result.stdout
+
+
+@pytest.mark.slow
+def test_bench_against_another_checkout_gives_each_configurations_ratio(tmp_path):
+    """`run.sh bench --against DIR` with DIR a copy of the kit's own three files: each configuration is timed beside
+    DIR's in the same rounds, and a table gives this checkout's rate over DIR's for every file, batch and K (a
+    finite, positive ratio; its value means nothing at this budget). Slow: 16 short training runs."""
+    for name in ("ddpg", "td3", "ddpgpp"):
+        shutil.copy(RUN_SH.parent / f"{name}.py", tmp_path)
+    result = run_child(["bash", str(RUN_SH), "bench", "--env", "Pendulum-v1", "--rounds", "1", "--steps", "100",
+                        "--learning-starts", "20", "--ks", "1 2", "--batches", "100", "--against", str(tmp_path)],
+                       400, env={**os.environ, "PYTHON": sys.executable})
+    assert result.returncode == 0, result.stderr[-2000:]
+    table = result.stdout.split(f"this checkout over --against {tmp_path}")[1]
+    rows = [line.split("|")[1:-1] for line in table.splitlines() if line.startswith("| ") and ".py" in line]
+    assert [cells[0].strip() for cells in rows] == ["ddpg.py", "td3.py", "ddpgpp.py", "ddpgpp.py --propensity"]
+    for cells in rows:
+        assert cells[1].strip() == "100" and all(0 < float(c.split()[0]) < math.inf for c in cells[2:4]), cells
 
 
 # The smoke grid's process (Pendulum-v1, ddpgpp, hidden 256, 2 seeds, 2000 steps), sized by hand: the buffer

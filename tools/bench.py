@@ -1,11 +1,12 @@
 """The speed benchmark (./run.sh bench): seed-steps per second after learning starts of each file (and ddpgpp.py
 --propensity) for K seeds in one process, median of --rounds short in-process runs taken round-robin, and the
 costs beside it: the matmul FLOPs of a seed-step, --propensity's share at each K, the per-seed random streams,
-torch.set_flush_denormal on and off, and CleanRL's TD3 file (--cleanrl DIR) in the same rounds. docs/speed.md
-reads one run.
+torch.set_flush_denormal on and off, CleanRL's TD3 file (--cleanrl DIR) in the same rounds, and the kit's files
+of another checkout (--against DIR: a worktree of an earlier commit, say) in the same rounds, each configuration's
+ratio to it. docs/speed.md reads one run.
 
     ./run.sh bench [--env E] [--rounds N] [--steps N] [--learning-starts N] [--ks 'K ...'] [--batches 'B ...']
-                   [--cleanrl DIR] [-- flags for every run]
+                   [--cleanrl DIR] [--against DIR] [-- flags for every run]
 
 It runs the files through their main(argv) alone."""
 import argparse
@@ -36,13 +37,13 @@ modules = {}
 class Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, as run.sh's other refusals
         raise SystemExit(f"run.sh: error: bench takes --env ENV --rounds N --steps N --learning-starts N --ks 'K ...' "
-                         f"--batches 'B ...' --cleanrl DIR [-- flags for every run], got {message}")
+                         f"--batches 'B ...' --cleanrl DIR --against DIR [-- flags for every run], got {message}")
 
 
 def parse(argv):
     parser = Parser(prog="run.sh bench")
     for flag, default in (("--env", "Hopper-v4"), ("--ks", "1 2 4 8 16"), ("--batches", "100 256"),
-                          ("--cleanrl", "")):
+                          ("--cleanrl", ""), ("--against", "")):
         parser.add_argument(flag, default=default)
     for flag, default in (("--rounds", 3), ("--steps", 1200), ("--learning-starts", 300)):
         parser.add_argument(flag, type=int, default=default)
@@ -50,13 +51,16 @@ def parse(argv):
     args = parser.parse_args(ours)
     if not all(k.isdigit() and int(k) > 0 for k in args.ks.split()) or not args.ks.split() or not args.batches.split():
         parser.error(f"--ks {args.ks!r} --batches {args.batches!r}")
+    if args.against and not all((Path(args.against) / f"{name}.py").is_file() for name, _, _ in FILES):
+        parser.error(f"--against {args.against!r}, a folder without the kit's ddpg.py, td3.py and ddpgpp.py")
     args.extra, args.ks, args.batches = extra, [int(k) for k in args.ks.split()], args.batches.split()
     return args
 
 
 def load(name):
+    """An algorithm file by its name (the kit's) or its path (--against's), imported once."""
     if name not in modules:
-        modules[name] = kit.load(name, "bench")
+        modules[name] = kit.load(name, "against" if name.endswith(".py") else "bench")
         warnings.simplefilter("ignore")  # (again: gymnasium sets its own filter on import)
     return modules[name]
 
@@ -135,6 +139,20 @@ def measure(configs):
     return sps, denormal, clean, flops
 
 
+def print_against(sps):
+    """Each configuration's seed-steps per second over that of --against's files, the median of the ratios within
+    a round (the drift cancels), and the range of those ratios."""
+    print(f"\nthis checkout over --against {A.against}: seed-steps per second, median (min-max) of the ratios within "
+          "each round:\n")
+    print("| file | batch | " + " | ".join(f"K={k}" for k in A.ks) + " |")
+    print("| --- | ---: | " + " | ".join("---:" for _ in A.ks) + " |")
+    for b in A.batches:
+        for _, _, label in FILES:
+            ratios = [sorted(x / y for x, y in zip(sps[label, b, k], sps["against " + label, b, k])) for k in A.ks]
+            print(f"| {label} | {b} | " + " | ".join(f"{statistics.median(r):.3f} ({r[0]:.3f}-{r[-1]:.3f})"
+                                                    for r in ratios) + " |")
+
+
 def print_table(sps, flops):
     med = {key: statistics.median(v) for key, v in sps.items()}
     print(f"\n{A.env}, {A.rounds} rounds, each run {A.steps}/K steps (at least 100) after {A.learning_starts} random "
@@ -195,8 +213,13 @@ def per_seed_streams(med):
 def main():
     configs = [(name, flags + ["--batch-size", b], label, b, k)
                for b in A.batches for name, flags, label in FILES for k in A.ks]
+    if A.against:  # each configuration followed by the same one of --against's files
+        configs = [c for name, flags, label, b, k in configs
+                   for c in [(name, flags, label, b, k), (f"{A.against}/{name}.py", flags, "against " + label, b, k)]]
     sps, denormal, clean, flops = measure(configs)
     med = print_table(sps, flops)
+    if A.against:
+        print_against(sps)
     per_seed_streams(med)
     on, off = statistics.median(denormal[True]), statistics.median(denormal[False])
     by_round = ", ".join(f"{a / b:.2f}" for a, b in zip(denormal[True], denormal[False]))
