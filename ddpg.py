@@ -562,13 +562,6 @@ def release(folders):
             HELD.pop(path).close()
 
 
-def resume_path(args, folders):
-    """The --resume path that continues this run: model.pt, with {seed} for a group."""
-    if len(folders) == 1:
-        return folders[0] / "model.pt"
-    return Path(args.resume) if args.resume else run_dirs(args, ["{seed}"] * len(folders))[0] / "model.pt"
-
-
 def run_config(args, device, seed):
     """Every flag, the package versions and the hash of this file, so a result traces to its code."""
     source = Path(__file__).resolve()
@@ -656,8 +649,7 @@ def finish(logs, step, stopped_by, actor):
     release(logs.dirs)
     args, folders = logs.args, ", ".join(map(str, logs.dirs))
     if stopped_by:
-        raise SystemExit(f"stopped by {stopped_by} at step {step}; logs in {folders}"
-                         + (f"; continue with --resume {resume_path(args, logs.dirs)}" if args.save_model else ""))
+        raise SystemExit(f"stopped by {stopped_by} at step {step}; logs in {folders}; {logs.checkpoints.kept()}")
     if logs.ended:
         fail("; ".join(logs.ended))
     if args.capture_video and step == args.total_timesteps:
@@ -808,11 +800,11 @@ class Checkpoints:
         self.step, self.saved_rows = step, buffer.added
 
     def kept(self):
-        """Where the last whole checkpoints are, in words."""
+        """Where the last whole checkpoints are, in words, with the --resume path that goes on (a group's: {seed})."""
         if self.step is None:
             return "it has no checkpoint yet"
-        resume = resume_path(self.args, self.dirs)
-        return f"its checkpoints of step {self.step} are whole: continue with --resume {resume}"
+        folder = self.dirs[0] if len(self.dirs) == 1 else run_dirs(self.args, ["{seed}"] * len(self.dirs))[0]
+        return f"its checkpoints of step {self.step} are whole: continue with --resume {folder / 'model.pt'}"
 
     def restore(self, agent, buffer, rngs, envs):
         """Each seed's networks, optimizers, random streams and buffer from its --resume checkpoint; returns the step,
@@ -1139,9 +1131,10 @@ def evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim):
     return {"eval_return": mean, "eval_std": std, "eval_success": success}
 
 
-def record_video(actor, env_id, seeds, folders):
+def record_video(actor, env_id, seeds, folders, max_bytes=2_000_000):
     """The first episode of an evaluation of each seed (seeded seed + 100: its return is a logged one) as a GIF in
-    folder/videos, at half the render's size, 64 colours and about 20 frames a second; says why not where it cannot."""
+    folder/videos, at half the render's size, 64 colours and about 20 frames a second, or every 2nd, 4th, ... of those
+    frames, each shown longer, where it would pass max_bytes (a README's budget); says why not where it cannot."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import imageio.v3 as iio
@@ -1149,9 +1142,12 @@ def record_video(actor, env_id, seeds, folders):
         for env, seed, folder, (episode_return, *_) in zip(envs, seeds, folders, evaluate(actor, envs, seeds, 1)):
             fps, path = env.metadata.get("render_fps", 30), folder / "videos" / f"eval-seed{seed}.gif"
             path.parent.mkdir(exist_ok=True)
-            skip = max(1, round(fps / 20))
-            frames = np.stack(env.render()[::skip])[:, ::2, ::2]  # every skip-th frame, every 2nd pixel
-            iio.imwrite(path, frames, duration=1000 * skip / fps, loop=0, bits=6)
+            frames, skip = env.render(), max(1, round(fps / 20))
+            while True:  # every skip-th frame, every 2nd pixel
+                iio.imwrite(path, np.stack(frames[::skip])[:, ::2, ::2], duration=1000 * skip / fps, loop=0, bits=6)
+                if path.stat().st_size <= max_bytes or 2 * skip >= len(frames):
+                    break
+                skip *= 2
             print(f"GIF of an episode of return {episode_return:.2f} written to {path}")
     except Exception as error:  # no EGL/OSMesa renderer on this machine
         print(f"no video: {type(error).__name__}: {error} (needs imageio and MUJOCO_GL=egl or osmesa)")

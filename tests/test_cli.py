@@ -510,6 +510,29 @@ def test_capture_video_writes_a_gif_of_the_first_evaluation_episode(td3, tmp_pat
     assert max(len(np.unique(frame.reshape(-1, 3), axis=0)) for frame in frames) <= 64
 
 
+def test_a_gif_over_its_byte_budget_keeps_every_other_frame(td3, tmp_path, capsys):
+    """Where an episode's GIF would pass max_bytes, record_video keeps every 2nd (then 4th, ...) of its frames, each
+    shown twice as long, until it fits (HalfCheetah's 1001 frames at 20 a second made 3.2 MB): Reacher-v4's
+    50-step episode, its GIF written again under a budget of one byte less than its size."""
+    args = td3.parse_args(["--env", "Reacher-v4"])
+    env = td3.make_env("Reacher-v4", 3)
+    low, high = env.action_space.low, env.action_space.high
+    actor = td3.make_agent(args, env.observation_space.shape[0], low.size, low, high, [torch.Generator()]).actor
+    gifs = []
+    for name, budget in (("whole", 10**9), ("halved", None)):
+        (tmp_path / name).mkdir()
+        budget = budget or gifs[0].stat().st_size - 1
+        td3.record_video(actor, "Reacher-v4", [3], [tmp_path / name], max_bytes=budget)
+        if "no video:" in capsys.readouterr().out:
+            pytest.skip("no renderer here")
+        gifs.append(tmp_path / name / "videos" / "eval-seed3.gif")
+    import imageio.v3 as iio
+    whole, halved = (len(iio.imread(gif)) for gif in gifs)
+    assert halved == (whole + 1) // 2 and whole > 2
+    assert iio.immeta(gifs[1])["duration"] == pytest.approx(2 * iio.immeta(gifs[0])["duration"], abs=10)
+    assert gifs[1].stat().st_size < gifs[0].stat().st_size
+
+
 def test_a_mujoco_video_follows_the_body(td3):
     """Where the MuJoCo model has a tracking camera ("track"), a rendering env (--capture-video) films from it:
     Hopper-v4 moved 5 m along x is still in view, where gymnasium's default camera shows bare floor."""
