@@ -359,6 +359,32 @@ def table(title, text, envs, labels, cells, paper=None, footnote=None, source="p
     return lines
 
 
+def readme_table(exp, runs):
+    """The table a COVERS page gives the README: a row per env and method, and one of CleanRL's TD3 where it is
+    published, with its final eval and training return (integers: mean ± population std, then each finished seed)
+    and the paper's Table 1 number (10M steps, so its order, not its size, compares)."""
+    cover = COVERS[exp]
+    cells, _ = grid(runs, {env: cover["budget"] for env in cover["envs"]})
+
+    def short(here, value):
+        values = np.array([v for v in map(value, here) if not math.isnan(v)])
+        return (f"{values.mean():.0f} ± {values.std():.0f} ({', '.join(f'{v:.0f}' for v in values)})"
+                if len(values) else "–")
+    rows = []
+    for env in cover["envs"]:
+        for label in cover["methods"]:
+            here = [r for r in cells.get((env, label), []) if r["finished"]]
+            rows.append(f"| {env} | {label} | {short(here, lambda r: final(r, 'eval_return'))} | "
+                        f"{short(here, late_train_return)} | {PAPER_RETURN.get((base(env), label), '–')} |")
+        if (base(env), "td3") in CLEANRL_TRAIN:
+            rows.append(f"| {env} | CleanRL's TD3 | – | {CLEANRL_TRAIN[base(env), 'td3']} | – |")
+    return section(f"Summary, {cover['budget']} steps (the README's table)",
+                   "Each env's methods: final deterministic eval and training return over the last 10 % of steps, "
+                   "mean ± population std (each finished seed); CleanRL's published TD3 (3 seeds, training return; "
+                   "lr 3e-4, batch 256, 25k random steps); the paper's Table 1 (10 seeds, 10M steps).",
+                   ["env", "method", "final deterministic eval", "training return, last 10 %", "paper (10M)"], rows)
+
+
 def section(title, text, columns, rows):
     """A titled markdown table: its title, text, header and rows."""
     return [f"## {title}", "", text, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)] + rows + [""]
@@ -544,6 +570,7 @@ def report(exp, runs, runs_dir):
                "above 2.5 %), and that of P(X > Y) mostly [0, 1]: 3 seeds rank little."
                if ranked else "scipy is not installed: no bootstrap intervals, pairs of methods or aggregates across "
                "envs on this page (pip install scipy)."), ""]
+    lines += readme_table(exp, runs) if exp in COVERS else []
     notes = [f"unfinished: {r['name']} at step {r['step']} of {r['total']}" for r in runs if not r["finished"]]
     notes += not_begun(exp, runs)
     # one table set per budget (or a single one), each with its notes on missing seeds

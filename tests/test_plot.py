@@ -238,6 +238,29 @@ def two_budgets(tmp_path):
     return runs
 
 
+def test_the_readme_table_gives_each_method_of_each_env_in_integers(tmp_path):
+    """A COVERS page's table for the README: a row per env and method in the page's order, final eval and training
+    return of the finished seeds as integers (mean ± population std, each seed), '–' where a method has none, the
+    paper's Table 1 number, and CleanRL's published TD3 under each env that has one."""
+    runs_dir = tmp_path / "runs"
+    for seed, (score, train) in enumerate([(100, 10), (200, 20), (600, 30)], 1):
+        write_run(runs_dir, f"quick__Hopper-v4__td3__s{seed}", "td3", seed, rows(score, [(train, 1), (train, 1)]))
+    write_run(runs_dir, "quick__Hopper-v4__td3__s4", "td3", 4, rows(9999, [(0, 1), (0, 1)], last=500))  # unfinished
+    plot_module = load_plot()
+    plot_module.COVERS = {"quick": {"budget": 1000, "envs": ("Hopper-v4", "Walker2d-v4"), "methods": ("td3", "ddpgpp"),
+                                    "from": {}}}
+    runs, _ = plot_module.load_runs(runs_dir)
+    assert plot_module.readme_table("quick", runs)[4:] == [
+        "| env | method | final deterministic eval | training return, last 10 % | paper (10M) |", "|---|---|---|---|---|",
+        "| Hopper-v4 | td3 | 300 ± 216 (100, 200, 600) | 20 ± 8 (10, 20, 30) | 2752 |",
+        "| Hopper-v4 | ddpgpp | – | – | 2832 |",
+        "| Hopper-v4 | CleanRL's TD3 | – | 3135 ± 360 | – |",
+        "| Walker2d-v4 | td3 | – | – | 4753 |",
+        "| Walker2d-v4 | ddpgpp | – | – | 5701 |",
+        "| Walker2d-v4 | CleanRL's TD3 | – | 4058 ± 659 | – |", ""]
+    assert "## Summary, 1000 steps (the README's table)" in plot_module.report("quick", runs, runs_dir)[0]
+
+
 def test_cleanrls_td3_stands_beside_the_training_return_of_its_budget_only(two_budgets):
     """CleanRL's published TD3 training return: a column beside td3's in the training-return table of the rows of
     its budget (here the fixture's 2000 steps stand for its 1M), in no table of another budget, in no eval table."""
@@ -505,8 +528,9 @@ def test_page_takes_in_another_experiments_runs(tmp_path):
               env="HalfCheetah-v4", total=1000000)
     stdout = plot("--runs", runs, "--out", tmp_path / "results", block=NEITHER).stdout
     md = (tmp_path / "results" / "mujoco1m.md").read_text()
-    header = next(line for line in md.splitlines() if line.startswith("| env |"))
+    header = next(line for line in md.split("## Final evaluation return")[1].splitlines() if line.startswith("| env"))
     assert header == "| env | steps | td3 | paper (td3) | ddpgpp | paper (ddpgpp) | ddpgpp propensity |"
+    assert "| Hopper-v4 | ddpgpp propensity | 3000 ± 0 (3000) | 2000 ± 0 (2000) | – |" in md  # the README's table
     assert "4 runs in" in md and "With hopper's runs of Hopper-v4 at 1000000 steps" in md
     assert "| Hopper-v4 | 1000000 | 3000.0 ± 0.0 (n=1): 3000 | 2752 |" in md and "policy-noise" not in md
     for note in ["unfinished: mujoco1m__HalfCheetah-v4__td3__s1 at step 5000 of 1000000"] + [
