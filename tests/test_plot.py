@@ -55,12 +55,13 @@ def runs(tmp_path):
     return runs
 
 
-def plot(*args, block=()):
-    """plot.py run with `args` in a fresh interpreter in which the modules `block` cannot be imported."""
+def plot(*args, block=(), cwd=None):
+    """plot.py run with `args` in a fresh interpreter (in folder cwd) in which the modules `block` cannot be
+    imported."""
     code = ("import sys, runpy; " + "".join(f"sys.modules[{name!r}] = None; " for name in block)
             + f"sys.argv = ['plot.py'] + {list(map(str, args))!r}; "
             + f"runpy.run_path({str(ROOT / 'plot.py')!r}, run_name='__main__')")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=cwd)
     assert result.returncode == 0, result.stderr
     return result
 
@@ -106,7 +107,7 @@ def test_tables_and_notes(runs, tmp_path):
     for note in ("unfinished: quick__Hopper-v4__ddpg__s3 at step 500 of 1000",
                  "missing: Hopper-v4 ddpgpp propensity seeds 2, 3"):
         assert note in md and note in stdout
-    assert "9999" not in md
+    assert "9999" not in md.split("\n", 3)[3]  # (below the line that names tmp_path)
     assert "matplotlib is not installed" in plot("--runs", runs, "--out", out, "quick", block=NEITHER).stderr
     assert not (out / "quick.png").exists() and not (out / "td3.md").exists()
 
@@ -171,7 +172,8 @@ def test_propensity_diagnostics(tmp_path):
     assert [tables[title] for title in titles[5:]] == [[f"| Hopper-v4 | 1000 | {cell} † |"] for cell in (
         "0.625 ± 0.075 (n=2): 0.550, 0.700", "0.750 ± 0.250 (n=2): 1.000, 0.500",
         "0.300 ± 0.100 (n=2): 0.400, 0.200", "0.550 ± 0.150 (n=2): 0.700, 0.400", "5.0 ± 5.0 (n=2): 10.0, 0.0")]
-    assert "coefficient of variation" in md and "Fig. 4b" in md and "99" not in md
+    # the rows of 1500 and 1800 (0.99) lie in no table (the page names tmp_path, whose pytest-N may hold 99)
+    assert "coefficient of variation" in md and "Fig. 4b" in md and "0.99" not in md.split("\n", 3)[3]
 
     runs = tmp_path / "runs"
     for name, seed, final_eval, success in (("door-a", 1, 10, 0.2), ("door-b", 2, 20, 0.4)):
@@ -261,6 +263,34 @@ def test_the_readme_table_gives_each_method_of_each_env_in_integers(tmp_path):
     assert "## Summary, 1000 steps (the README's table)" in plot_module.report("quick", runs, runs_dir)[0]
 
 
+README_TABLE = "| env | method | final deterministic eval | training return, last 10 % | paper (10M) |"
+
+
+def markdown_table(text, header):
+    """The lines of the markdown table under `header` in text, header included."""
+    lines = text.splitlines()
+    start = lines.index(header)
+    return lines[start:start + next(i for i, line in enumerate(lines[start:] + [""]) if not line.startswith("|"))]
+
+
+def test_the_readmes_table_is_the_one_its_page_opens_with():
+    """The README's table of the three tasks at 1M is, row for row, the first table of results/mujoco1m.md, which
+    plot.py writes from the committed runs: no number in it is typed by hand."""
+    readme, page = ((ROOT / name).read_text() for name in ("README.md", "results/mujoco1m.md"))
+    assert len(markdown_table(page, README_TABLE)) == 2 + 3 * 4  # three envs: three methods and CleanRL's TD3 each
+    assert markdown_table(readme, README_TABLE) == markdown_table(page, README_TABLE)
+
+
+def test_the_committed_pages_are_what_plot_writes_from_the_committed_runs(tmp_path):
+    """Every results/<experiment>.md, written again by plot.py from results/runs, byte for byte (with scipy: the
+    committed pages carry its intervals)."""
+    pytest.importorskip("scipy")
+    pages = sorted(p for p in (ROOT / "results").glob("*.md") if not p.name.endswith("-notes.md"))
+    plot("--runs", "results/runs", "--out", tmp_path, *[p.stem for p in pages], block=("matplotlib",), cwd=ROOT)
+    for page in pages:
+        assert (tmp_path / page.name).read_text() == page.read_text(), page.name
+
+
 def test_cleanrls_td3_stands_beside_the_training_return_of_its_budget_only(two_budgets):
     """CleanRL's published TD3 training return: a column beside td3's in the training-return table of the rows of
     its budget (here the fixture's 2000 steps stand for its 1M), in no table of another budget, in no eval table."""
@@ -319,7 +349,7 @@ def test_tables_per_budget(two_budgets, tmp_path):
                  "missing: HalfCheetah-v4 ddpgpp seeds 10 (1000 steps)"):
         assert f"- {note}" in md and note in stdout
     assert sum(line.startswith("- ") for line in lines) == 3
-    assert "77777" not in md and "88888" not in md
+    assert "77777" not in md.split("\n", 3)[3] and "88888" not in md.split("\n", 3)[3]  # (below tmp_path's line)
 
 
 def test_wall_time(tmp_path):
