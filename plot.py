@@ -250,6 +250,12 @@ def have_scipy():
     return True
 
 
+def versions():
+    """The versions that make the page's numbers: 'scipy X, numpy Y'."""
+    import scipy
+    return f"scipy {scipy.__version__}, numpy {np.__version__}"
+
+
 def mean(x, axis=-1):
     return np.mean(x, axis=axis)
 
@@ -565,7 +571,8 @@ def report(exp, runs, runs_dir):
                "envs, its aggregate across envs. The intervals are percentile intervals (as rliable; BCa can fail or "
                "degenerate with 3 seeds; a percentile interval is always finite, and collapses to a point where "
                f"every resample gives the same value) of scipy.stats.bootstrap, {BOOTSTRAP['n_resamples']} "
-               f"resamples from a generator of seed {BOOTSTRAP_SEED}: the page is the same when regenerated. With 3 "
+               f"resamples from a generator of seed {BOOTSTRAP_SEED}: the page is the same when regenerated (with "
+               f"{versions()}). With 3 "
                "seeds the interval of a mean is the seeds' range (one seed drawn three times has probability 1/27, "
                "above 2.5 %), and that of P(X > Y) mostly [0, 1]: 3 seeds rank little."
                if ranked else "scipy is not installed: no bootstrap intervals, pairs of methods or aggregates across "

@@ -282,10 +282,13 @@ def test_the_readmes_table_is_the_one_its_page_opens_with():
 
 
 def test_the_committed_pages_are_what_plot_writes_from_the_committed_runs(tmp_path):
-    """Every results/<experiment>.md, written again by plot.py from results/runs, byte for byte (with scipy: the
-    committed pages carry its intervals)."""
+    """Every results/<experiment>.md, written again by plot.py from results/runs, byte for byte, with the scipy and
+    numpy that each page names (their bootstrap intervals may differ under others)."""
     pytest.importorskip("scipy")
     pages = sorted(p for p in (ROOT / "results").glob("*.md") if not p.name.endswith("-notes.md"))
+    for page in pages:
+        if load_plot().versions() not in page.read_text():
+            pytest.skip(f"{page.name} was written with other versions than this {load_plot().versions()}")
     plot("--runs", "results/runs", "--out", tmp_path, *[p.stem for p in pages], block=("matplotlib",), cwd=ROOT)
     for page in pages:
         assert (tmp_path / page.name).read_text() == page.read_text(), page.name
