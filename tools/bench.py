@@ -120,7 +120,8 @@ def measure(configs):
     flops = {}
     with tempfile.TemporaryDirectory() as out:
         for i in range(A.rounds):  # round-robin, so that the machine's drift reaches every configuration alike
-            for name, flags, label, b, k in configs:
+            swapped = [c for pair in zip(configs[1::2], configs[::2]) for c in pair]  # (--against: theirs first)
+            for name, flags, label, b, k in swapped if A.against and i % 2 else configs:
                 sps[label, b, k].append(seed_sps(name, flags, k, out))
                 print(f"round {i + 1}/{A.rounds}: {label} batch {b} K={k}: {sps[label, b, k][-1]:.0f} seed-steps/s",
                       file=sys.stderr)
@@ -213,7 +214,7 @@ def per_seed_streams(med):
 def main():
     configs = [(name, flags + ["--batch-size", b], label, b, k)
                for b in A.batches for name, flags, label in FILES for k in A.ks]
-    if A.against:  # each configuration followed by the same one of --against's files
+    if A.against:  # each configuration beside the same one of --against's files, which goes first in odd rounds
         configs = [c for name, flags, label, b, k in configs
                    for c in [(name, flags, label, b, k), (f"{A.against}/{name}.py", flags, "against " + label, b, k)]]
     sps, denormal, clean, flops = measure(configs)
