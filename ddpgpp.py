@@ -805,7 +805,6 @@ def format_row(row):
                     else f"{row[c]:.6g}" if isinstance(row[c], float) else str(row[c]) for c in COLUMNS) + "\n"
 
 
-
 def append(path, text):
     """text appended to path; where the write fails, the file is cut back to its old size and the OSError raised."""
     size = path.stat().st_size if path.exists() else 0
