@@ -53,9 +53,9 @@ PAPER_RETURN = {
     ("Humanoid", "ddpgpp propensity"): 6384,
 }
 PAPER_SUCCESS = {("AdroitHandDoor", "td3"): 0, ("AdroitHandDoor", "ddpgpp"): 34}
-# CleanRL's published TD3 at 1M steps (3 seeds, training return, mean ± std; its settings: lr 3e-4, batch 256, 25k
-# random steps): beside the training return of the rows of that budget only
+# CleanRL's published TD3 at 1M steps (training return): beside the training return of the rows of that budget only
 CLEANRL_BUDGET = 1000000
+CLEANRL = "its published TD3 (3 seeds, training return, mean ± std; lr 3e-4, batch 256, 25k random steps)"
 CLEANRL_TRAIN = {("Hopper", "td3"): "3135 ± 360", ("HalfCheetah", "td3"): "9583 ± 126",
                  ("Walker2d", "td3"): "4058 ± 659"}
 # Pages that take in other experiments' runs: experiment -> the budget, envs and methods of its page, and
@@ -367,27 +367,23 @@ def table(title, text, envs, labels, cells, paper=None, footnote=None, source="p
 
 def readme_table(exp, runs):
     """The table a COVERS page gives the README: a row per env and method, and one of CleanRL's TD3 where it is
-    published, with its final eval and training return (integers: mean ± population std, then each finished seed)
-    and the paper's Table 1 number (10M steps, so its order, not its size, compares)."""
+    published, with its final eval and training return (summary's cells in integers) and the paper's Table 1 number
+    (10M steps, so its order, not its size, compares)."""
     cover = COVERS[exp]
     cells, _ = grid(runs, {env: cover["budget"] for env in cover["envs"]})
-
-    def short(here, value):
-        values = np.array([v for v in map(value, here) if not math.isnan(v)])
-        return (f"{values.mean():.0f} ± {values.std():.0f} ({', '.join(f'{v:.0f}' for v in values)})"
-                if len(values) else "–")
     rows = []
     for env in cover["envs"]:
         for label in cover["methods"]:
             here = [r for r in cells.get((env, label), []) if r["finished"]]
-            rows.append(f"| {env} | {label} | {short(here, lambda r: final(r, 'eval_return'))} | "
-                        f"{short(here, late_train_return)} | {PAPER_RETURN.get((base(env), label), '–')} |")
+            rows.append(f"| {env} | {label} | {summary([final(r, 'eval_return') for r in here], decimals=0)} | "
+                        f"{summary(map(late_train_return, here), decimals=0)} | "
+                        f"{PAPER_RETURN.get((base(env), label), '–')} |")
         if (base(env), "td3") in CLEANRL_TRAIN:
             rows.append(f"| {env} | CleanRL's TD3 | – | {CLEANRL_TRAIN[base(env), 'td3']} | – |")
     return section(f"Summary, {cover['budget']} steps (the README's table)",
                    "Each env's methods: final deterministic eval and training return over the last 10 % of steps, "
-                   "mean ± population std (each finished seed); CleanRL's published TD3 (3 seeds, training return; "
-                   "lr 3e-4, batch 256, 25k random steps); the paper's Table 1 (10 seeds, 10M steps).",
+                   f"mean ± population std (n = finished seeds): each seed; CleanRL: {CLEANRL}; the paper's Table 1 "
+                   "(10 seeds, 10M steps).",
                    ["env", "method", "final deterministic eval", "training return, last 10 %", "paper (10M)"], rows)
 
 
@@ -511,8 +507,7 @@ def tables(runs, envs, budget=None, ranked=False):
     lines += scored(f"Training return, last 10 % of steps{at}",
                     "Mean return of the training episodes (with exploration noise) that ended in the last 10 % of "
                     "steps, rows weighted by train_episodes: what CleanRL reports."
-                    + (f" CleanRL: its published TD3 at {CLEANRL_BUDGET} steps (3 seeds, mean ± std; lr 3e-4, batch "
-                       "256, 25k random steps)." if CLEANRL_BUDGET in envs.values() else ""),
+                    + (f" CleanRL: {CLEANRL}, at {CLEANRL_BUDGET} steps." if CLEANRL_BUDGET in envs.values() else ""),
                     late_train_return, paper=CLEANRL_TRAIN, source="CleanRL", budget=CLEANRL_BUDGET)
     if any(not math.isnan(wall_minutes(r)) for here in cells.values() for r in here):
         lines += table(f"Training wall time (minutes){at}",

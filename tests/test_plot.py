@@ -18,6 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = ("step,time,sps,train_return,train_length,train_episodes,eval_return,eval_std,eval_success,critic_loss,"
            "actor_loss,q_mean,propensity_accuracy,beta_mean,beta_tilde_mean,ess").split(",")
 
+# The header of the README's table of the three tasks at 1M, the first table of a COVERS page
+README_TABLE = "| env | method | final deterministic eval | training return, last 10 % | paper (10M) |"
+
 
 def write_run(runs, name, algo, seed, rows, exp="quick", env="Hopper-v4", total=1000):
     """A run folder as the files write it: config.json and metrics.csv (rows: dicts of columns)."""
@@ -242,8 +245,8 @@ def two_budgets(tmp_path):
 
 def test_the_readme_table_gives_each_method_of_each_env_in_integers(tmp_path):
     """A COVERS page's table for the README: a row per env and method in the page's order, final eval and training
-    return of the finished seeds as integers (mean ± population std, each seed), '–' where a method has none, the
-    paper's Table 1 number, and CleanRL's published TD3 under each env that has one."""
+    return of the finished seeds as integers (mean ± population std (n): each seed), '–' where a method has none,
+    the paper's Table 1 number, and CleanRL's published TD3 under each env that has one."""
     runs_dir = tmp_path / "runs"
     for seed, (score, train) in enumerate([(100, 10), (200, 20), (600, 30)], 1):
         write_run(runs_dir, f"quick__Hopper-v4__td3__s{seed}", "td3", seed, rows(score, [(train, 1), (train, 1)]))
@@ -253,17 +256,14 @@ def test_the_readme_table_gives_each_method_of_each_env_in_integers(tmp_path):
                                     "from": {}}}
     runs, _ = plot_module.load_runs(runs_dir)
     assert plot_module.readme_table("quick", runs)[4:] == [
-        "| env | method | final deterministic eval | training return, last 10 % | paper (10M) |", "|---|---|---|---|---|",
-        "| Hopper-v4 | td3 | 300 ± 216 (100, 200, 600) | 20 ± 8 (10, 20, 30) | 2752 |",
+        README_TABLE, "|---|---|---|---|---|",
+        "| Hopper-v4 | td3 | 300 ± 216 (n=3): 100, 200, 600 | 20 ± 8 (n=3): 10, 20, 30 | 2752 |",
         "| Hopper-v4 | ddpgpp | – | – | 2832 |",
         "| Hopper-v4 | CleanRL's TD3 | – | 3135 ± 360 | – |",
         "| Walker2d-v4 | td3 | – | – | 4753 |",
         "| Walker2d-v4 | ddpgpp | – | – | 5701 |",
         "| Walker2d-v4 | CleanRL's TD3 | – | 4058 ± 659 | – |", ""]
     assert "## Summary, 1000 steps (the README's table)" in plot_module.report("quick", runs, runs_dir)[0]
-
-
-README_TABLE = "| env | method | final deterministic eval | training return, last 10 % | paper (10M) |"
 
 
 def markdown_table(text, header):
@@ -286,9 +286,10 @@ def test_the_committed_pages_are_what_plot_writes_from_the_committed_runs(tmp_pa
     numpy that each page names (their bootstrap intervals may differ under others)."""
     pytest.importorskip("scipy")
     pages = sorted(p for p in (ROOT / "results").glob("*.md") if not p.name.endswith("-notes.md"))
+    versions = load_plot().versions()
     for page in pages:
-        if load_plot().versions() not in page.read_text():
-            pytest.skip(f"{page.name} was written with other versions than this {load_plot().versions()}")
+        if versions not in page.read_text():
+            pytest.skip(f"{page.name} was written with other versions than this {versions}")
     plot("--runs", "results/runs", "--out", tmp_path, *[p.stem for p in pages], block=("matplotlib",), cwd=ROOT)
     for page in pages:
         assert (tmp_path / page.name).read_text() == page.read_text(), page.name
@@ -309,7 +310,7 @@ def test_cleanrls_td3_stands_beside_the_training_return_of_its_budget_only(two_b
     assert cheetah.split(" | ")[3] == "9583 ± 126" and walker.split(" | ")[3] == "4058 ± 659", (cheetah, walker)
     assert "CleanRL" not in header("## Training return, last 10 % of steps, 1000 steps")
     assert "CleanRL" not in header("## Final evaluation return, 2000 steps")
-    assert "CleanRL: its published TD3 at 2000 steps" in "\n".join(lines)
+    assert "CleanRL: its published TD3 (3 seeds" in "\n".join(lines) and "at 2000 steps." in "\n".join(lines)
 
 
 def test_tables_per_budget(two_budgets, tmp_path):
@@ -563,7 +564,8 @@ def test_page_takes_in_another_experiments_runs(tmp_path):
     md = (tmp_path / "results" / "mujoco1m.md").read_text()
     header = next(line for line in md.split("## Final evaluation return")[1].splitlines() if line.startswith("| env"))
     assert header == "| env | steps | td3 | paper (td3) | ddpgpp | paper (ddpgpp) | ddpgpp propensity |"
-    assert "| Hopper-v4 | ddpgpp propensity | 3000 ± 0 (3000) | 2000 ± 0 (2000) | – |" in md  # the README's table
+    readme_row = "| Hopper-v4 | ddpgpp propensity | 3000 ± 0 (n=1): 3000 | 2000 ± 0 (n=1): 2000 | – |"
+    assert readme_row in md  # the README's table
     assert "4 runs in" in md and "With hopper's runs of Hopper-v4 at 1000000 steps" in md
     assert "| Hopper-v4 | 1000000 | 3000.0 ± 0.0 (n=1): 3000 | 2752 |" in md and "policy-noise" not in md
     for note in ["unfinished: mujoco1m__HalfCheetah-v4__td3__s1 at step 5000 of 1000000"] + [

@@ -118,9 +118,9 @@ def measure(configs):
     matmul FLOPs of a seed-step (two short single-seed runs, per extra step)."""
     sps, denormal, clean = {(label, b, k): [] for _, _, label, b, k in configs}, {True: [], False: []}, []
     flops = {}
+    swapped = [c for pair in zip(configs[1::2], configs[::2]) for c in pair]  # (--against: theirs first)
     with tempfile.TemporaryDirectory() as out:
         for i in range(A.rounds):  # round-robin, so that the machine's drift reaches every configuration alike
-            swapped = [c for pair in zip(configs[1::2], configs[::2]) for c in pair]  # (--against: theirs first)
             for name, flags, label, b, k in swapped if A.against and i % 2 else configs:
                 sps[label, b, k].append(seed_sps(name, flags, k, out))
                 print(f"round {i + 1}/{A.rounds}: {label} batch {b} K={k}: {sps[label, b, k][-1]:.0f} seed-steps/s",
@@ -130,7 +130,7 @@ def measure(configs):
             if A.cleanrl:
                 clean.append(cleanrl_sps("100"))
         for name, flags, label, b, _ in configs:
-            if (label, b) not in flops:
+            if (label, b) not in flops and not label.startswith("against "):  # (the same FLOPs as this checkout's)
                 counts = []
                 for total in (A.learning_starts + 10, A.learning_starts + 30):
                     with FlopCounterMode(display=False) as counter:
