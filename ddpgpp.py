@@ -1181,20 +1181,21 @@ def evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim):
           + ("" if math.isnan(success) else f", success rate {success:.2f}")
           + f" (step {ckpt['step']}, episodes of seed {seeds[0]})")
     if args.capture_video:
-        record_video(agent.actor, args.env, seeds, [Path(args.checkpoint).parent])
+        record_video(agent.actor, args.env, seeds, [Path(args.checkpoint).parent], Path(args.checkpoint).stem)
     return {"eval_return": mean, "eval_std": std, "eval_success": success}
 
 
-def record_video(actor, env_id, seeds, folders, max_bytes=2_000_000):
-    """The first episode of an evaluation of each seed (seeded seed + 100: its return is a logged one) as a GIF in
-    folder/videos, at half the render's size, 64 colours and about 20 frames a second, or every 2nd, 4th, ... of those
-    frames, each shown longer, where it would pass max_bytes (a README's budget); says why not where it cannot."""
+def record_video(actor, env_id, seeds, folders, name="eval", max_bytes=2_000_000):
+    """The first episode of an evaluation of each seed (seeded seed + 100: its return is a logged one) as a GIF,
+    folder/videos/<name>-seed<seed>.gif (--eval-only: the checkpoint's name), at half the render's size, 64 colours
+    and about 20 frames a second, or every 2nd, 4th, ... of those frames, each shown longer, where it would pass
+    max_bytes (a README's budget); says why not where it cannot."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import imageio.v3 as iio
         envs = [make_env(env_id, seed, render_mode="rgb_array_list") for seed in seeds]
         for env, seed, folder, (episode_return, *_) in zip(envs, seeds, folders, evaluate(actor, envs, seeds, 1)):
-            fps, path = env.metadata.get("render_fps", 30), folder / "videos" / f"eval-seed{seed}.gif"
+            fps, path = env.metadata.get("render_fps", 30), folder / "videos" / f"{name}-seed{seed}.gif"
             path.parent.mkdir(exist_ok=True)
             frames, skip = env.render(), max(1, round(fps / 20))
             while True:  # every skip-th frame, every 2nd pixel

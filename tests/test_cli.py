@@ -488,21 +488,22 @@ def test_the_same_seed_gives_identical_metrics(case, request, tmp_path):
 
 def test_capture_video_writes_a_gif_of_the_first_evaluation_episode(td3, tmp_path, capsys):
     """--eval-only --capture-video on InvertedPendulum-v4 (short episodes, 1 a step): a looping GIF in the
-    checkpoint's folder, half the render's size, at most 64 colours a frame, every round(fps / 20)-th frame (the
-    reset's included) of the episode seeded seed + 100, its return the logged one; where no renderer works the run
-    says so in one line."""
+    checkpoint's folder named after the checkpoint (two policies in one folder keep a GIF each), half the render's
+    size, at most 64 colours a frame, every round(fps / 20)-th frame (the reset's included) of the episode seeded
+    seed + 100, its return the logged one; where no renderer works the run says so in one line."""
     env = gym.make("InvertedPendulum-v4", render_mode="rgb_array")
     fps, skip, size = env.metadata["render_fps"], max(1, round(env.metadata["render_fps"] / 20)), env.unwrapped.height
     flags = ["--env", "InvertedPendulum-v4", *FAST[2:], "--eval-episodes", "1"]
     run_main(td3, tmp_path, *flags, "--total-timesteps", "300", "--learning-starts", "100", "--seed", "3", name="r")
     logged = float(read_metrics(tmp_path / "r" / "metrics.csv")[-1]["eval_return"])
     capsys.readouterr()
-    td3.main([*flags, "--eval-only", "--capture-video", "--checkpoint", str(tmp_path / "r" / "model.pt")])
+    shutil.copy(tmp_path / "r" / "model.pt", tmp_path / "r" / "policy-a.pt")
+    td3.main([*flags, "--eval-only", "--capture-video", "--checkpoint", str(tmp_path / "r" / "policy-a.pt")])
     out = capsys.readouterr().out
     if "no video:" in out:
         pytest.skip(out.strip().splitlines()[-1])
     import imageio.v3 as iio
-    gif = tmp_path / "r" / "videos" / "eval-seed3.gif"
+    gif = tmp_path / "r" / "videos" / "policy-a-seed3.gif"
     frames, meta = iio.imread(gif), iio.immeta(gif)
     assert f"GIF of an episode of return {logged:.2f} written to {gif}" in out
     assert frames.shape[:3] == (-(-(int(logged) + 1) // skip), size // 2, size // 2)
