@@ -58,6 +58,11 @@ def runs(tmp_path):
     return runs
 
 
+def tables_of(md):
+    """A page below its third line, which names the runs' folder (tmp_path, whose pytest-N may hold any number)."""
+    return md.split("\n", 3)[3]
+
+
 def plot(*args, block=(), cwd=None):
     """plot.py run with `args` in a fresh interpreter (in folder cwd) in which the modules `block` cannot be
     imported."""
@@ -110,7 +115,7 @@ def test_tables_and_notes(runs, tmp_path):
     for note in ("unfinished: quick__Hopper-v4__ddpg__s3 at step 500 of 1000",
                  "missing: Hopper-v4 ddpgpp propensity seeds 2, 3"):
         assert note in md and note in stdout
-    assert "9999" not in md.split("\n", 3)[3]  # (below the line that names tmp_path)
+    assert "9999" not in tables_of(md)
     assert "matplotlib is not installed" in plot("--runs", runs, "--out", out, "quick", block=NEITHER).stderr
     assert not (out / "quick.png").exists() and not (out / "td3.md").exists()
 
@@ -175,8 +180,8 @@ def test_propensity_diagnostics(tmp_path):
     assert [tables[title] for title in titles[5:]] == [[f"| Hopper-v4 | 1000 | {cell} † |"] for cell in (
         "0.625 ± 0.075 (n=2): 0.550, 0.700", "0.750 ± 0.250 (n=2): 1.000, 0.500",
         "0.300 ± 0.100 (n=2): 0.400, 0.200", "0.550 ± 0.150 (n=2): 0.700, 0.400", "5.0 ± 5.0 (n=2): 10.0, 0.0")]
-    # the rows of 1500 and 1800 (0.99) lie in no table (the page names tmp_path, whose pytest-N may hold 99)
-    assert "coefficient of variation" in md and "Fig. 4b" in md and "0.99" not in md.split("\n", 3)[3]
+    # the rows of 1500 and 1800 (0.99) lie in no table
+    assert "coefficient of variation" in md and "Fig. 4b" in md and "0.99" not in tables_of(md)
 
     runs = tmp_path / "runs"
     for name, seed, final_eval, success in (("door-a", 1, 10, 0.2), ("door-b", 2, 20, 0.4)):
@@ -353,7 +358,7 @@ def test_tables_per_budget(two_budgets, tmp_path):
                  "missing: HalfCheetah-v4 ddpgpp seeds 10 (1000 steps)"):
         assert f"- {note}" in md and note in stdout
     assert sum(line.startswith("- ") for line in lines) == 3
-    assert "77777" not in md.split("\n", 3)[3] and "88888" not in md.split("\n", 3)[3]  # (below tmp_path's line)
+    assert "77777" not in tables_of(md) and "88888" not in tables_of(md)
 
 
 def test_wall_time(tmp_path):
