@@ -368,7 +368,7 @@ def table(title, text, envs, labels, cells, paper=None, footnote=None, source="p
 def readme_table(exp, runs):
     """The table a COVERS page gives the README: a row per env and method, and one of CleanRL's TD3 where it is
     published, with its final eval and training return (summary's cells in integers) and the paper's Table 1 number
-    (10M steps, so its order, not its size, compares)."""
+    (10M steps, Hopper 3M: its order, not its size, compares)."""
     cover = COVERS[exp]
     cells, _ = grid(runs, {env: cover["budget"] for env in cover["envs"]})
     rows = []
@@ -383,8 +383,8 @@ def readme_table(exp, runs):
     return section(f"Summary, {cover['budget']} steps (the README's table)",
                    "Each env's methods: final deterministic eval and training return over the last 10 % of steps, "
                    f"mean ± population std (n = finished seeds): each seed; CleanRL: {CLEANRL}; the paper's Table 1 "
-                   "(10 seeds, 10M steps).",
-                   ["env", "method", "final deterministic eval", "training return, last 10 %", "paper (10M)"], rows)
+                   "(10 seeds, 10M steps, Hopper 3M).",
+                   ["env", "method", "final deterministic eval", "training return, last 10 %", "paper (Table 1)"], rows)
 
 
 def section(title, text, columns, rows):

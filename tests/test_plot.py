@@ -19,7 +19,7 @@ COLUMNS = ("step,time,sps,train_return,train_length,train_episodes,eval_return,e
            "actor_loss,q_mean,propensity_accuracy,beta_mean,beta_tilde_mean,ess").split(",")
 
 # The header of the README's table of the three tasks at 1M, the first table of a COVERS page
-README_TABLE = "| env | method | final deterministic eval | training return, last 10 % | paper (10M) |"
+README_TABLE = "| env | method | final deterministic eval | training return, last 10 % | paper (Table 1) |"
 
 
 def write_run(runs, name, algo, seed, rows, exp="quick", env="Hopper-v4", total=1000):
