@@ -407,6 +407,7 @@ import io
 import itertools
 import json
 import os
+import platform
 import re
 import shutil
 import signal
@@ -562,8 +563,21 @@ def release(folders):
             HELD.pop(path).close()
 
 
+def cpu_kind():
+    """What decides a CPU run's float rounding, so that a result can be matched to the kind of machine that made it:
+    the CPU's make and model (Linux's /proc/cpuinfo; elsewhere the platform's name) and the instruction set that
+    torch's kernels use."""
+    info = {}
+    with contextlib.suppress(OSError):
+        info = dict(map(str.strip, line.split(":", 1)) for line in (PROC / "cpuinfo").read_text().split("\n\n")[0]
+                    .splitlines() if ":" in line)
+    make = ("{vendor_id} family {cpu family} model {model} stepping {stepping} ({model name})".format_map(info)
+            if {"vendor_id", "cpu family", "model", "stepping", "model name"} <= set(info) else platform.processor())
+    return f"{make}, torch {torch.backends.cpu.get_cpu_capability()}"
+
+
 def run_config(args, device, seed):
-    """Every flag, the package versions and the hash of this file, so a result traces to its code."""
+    """Every flag, the package versions, the hash of this file and the CPU's kind, so a result traces to its code."""
     source = Path(__file__).resolve()
     try:
         commit = subprocess.run(["git", "-C", str(source.parent), "rev-parse", "HEAD"], capture_output=True,
@@ -573,7 +587,7 @@ def run_config(args, device, seed):
     # the versions from the installed packages' metadata, so that nothing more is imported
     installed = {(d.metadata["Name"] or "").lower(): d.version for d in importlib.metadata.distributions()}
     return {"algo": ALGO, "args": {**dataclasses.asdict(args), "seed": seed, "group": [args.seed, args.num_seeds]},
-            "argv": sys.argv, "device": str(device), "threads": torch.get_num_threads(),
+            "argv": sys.argv, "device": str(device), "threads": torch.get_num_threads(), "cpu": cpu_kind(),
             "file_sha256": hashlib.sha256(source.read_bytes()).hexdigest(), "git_commit": commit,
             "python": sys.version.split()[0], "torch": installed.get("torch"), "gymnasium": installed.get("gymnasium"),
             "mujoco": installed.get("mujoco"), "numpy": installed.get("numpy"),
@@ -835,11 +849,12 @@ def drop_unnamed_chunks(folder, chunks):
 
 
 def checkpoint_state(args, k, step, updates, agent, buffer, rng, env, episode_ended, chunks):
-    """What model.pt holds for seed k: what --eval-only needs (algo, env, network, seed, step, args, actor), and for
-    --resume the other networks, Adam's state, the random streams and the chunks of its buffer (None: no buffer)."""
+    """What model.pt holds for seed k: what --eval-only needs (algo, env, network, seed, step, args, actor; the kind
+    of CPU that wrote it), and for --resume the other networks, Adam's state, the random streams and the chunks of its
+    buffer (None: no buffer)."""
     return {"algo": ALGO, "env": args.env, "hidden_size": args.hidden_size, "seed": args.seed + k,
             "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim, "step": step, "updates": updates,
-            "episode_boundary": bool(episode_ended), "args": dataclasses.asdict(args),
+            "episode_boundary": bool(episode_ended), "args": dataclasses.asdict(args), "cpu": cpu_kind(),
             **{name: seed_slice(net.named_parameters(), k) for name, net in zip(NETWORKS, agent)},
             **{name: optimizer_slice(opt, k) for name, opt in zip(OPTIMIZERS, agent[4:])},
             "rng": {"torch": rng.get_state(), "env": env.unwrapped.np_random.bit_generator.state,

@@ -32,7 +32,8 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 #:               TD3's learning rate (1e-3), exploration noise (0.1), and both
 #:   hopper      Hopper at 1M (CleanRL's budget), 3 seeds: ddpgpp --propensity, td3, ddpgpp; at 300k the ablation
 #:               (--policy-frequency 2, --policy-noise 0.2, --no-actor-min-q) and ddpgpp --learning-rate 1e-3
-#:   mujoco1m    HalfCheetah and Walker2d at 1M, 3 seeds: ddpgpp --propensity, td3, ddpgpp
+#:   mujoco1m    at 1M, 3 seeds: HalfCheetah and Walker2d x ddpgpp --propensity, td3, ddpgpp; Humanoid x those and
+#:               ddpg; ddpg on HalfCheetah, Walker2d, Hopper; td3 at CleanRL's settings on HalfCheetah (a diagnostic arm)
 #:   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
 #: Other commands: test (python -m pytest -n 2 -q [pytest args]); policies (each run's final policy, what
 #: --eval-only needs, as OUT_DIR/<run>.pt, small enough to commit); gpu-check (the CUDA path in about 8 minutes,
@@ -94,6 +95,9 @@ hopper      3   1000000  Hopper | ddpgpp:--propensity td3 ddpgpp
 hopper      3   300000   Hopper | ddpgpp:--policy-frequency=2 ddpgpp:--policy-noise=0.2 ddpgpp:--no-actor-min-q
 hopper      3   300000   Hopper | ddpgpp:--learning-rate=1e-3
 mujoco1m    3   1000000  HalfCheetah Walker2d | ddpgpp:--propensity td3 ddpgpp
+mujoco1m    3   1000000  Humanoid | ddpgpp:--propensity ddpgpp td3 ddpg
+mujoco1m    3   1000000  HalfCheetah Walker2d Hopper | ddpg
+mujoco1m    3   1000000  HalfCheetah | td3:--learning-rate=3e-4,--batch-size=256,--learning-starts=25000
 smoke       2   2000     Pendulum-v1 | ddpgpp
 "
 

@@ -9,6 +9,7 @@ import importlib.util
 import json
 import math
 import os
+import platform
 import re
 import shutil
 import sys
@@ -116,6 +117,20 @@ def test_short_run_writes_config_metrics_and_model(algo, short_run):
     assert {"actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"} <= set(ckpt)
     assert (ckpt["algo"], ckpt["env"], ckpt["step"]) == (algo.ALGO, "Pendulum-v1", STEPS)
     assert ckpt["updates"] == STEPS - STARTS
+    assert config["cpu"] == ckpt["cpu"] == algo.cpu_kind()  # the kind of CPU that ran it, in both records
+
+
+def test_cpu_kind_names_the_cpus_make_model_and_torchs_instruction_set(algo, tmp_path, monkeypatch):
+    """cpu_kind: the first processor's vendor, family, model, stepping and name from /proc/cpuinfo, and the instruction
+    set torch's kernels use; without a readable cpuinfo, the platform's processor name."""
+    block = ("processor\t: {}\nvendor_id\t: GenuineIntel\ncpu family\t: 6\nmodel\t\t: 143\n"
+             "model name\t: Intel(R) Xeon(R)\nstepping\t: 8\nflags\t\t: fpu avx512f amx_tile\n")
+    (tmp_path / "cpuinfo").write_text(block.format(0) + "\n" + block.format(1).replace("143", "85"))
+    monkeypatch.setattr(algo, "PROC", tmp_path)
+    capability = torch.backends.cpu.get_cpu_capability()
+    assert algo.cpu_kind() == f"GenuineIntel family 6 model 143 stepping 8 (Intel(R) Xeon(R)), torch {capability}"
+    monkeypatch.setattr(algo, "PROC", tmp_path / "absent")
+    assert algo.cpu_kind() == f"{platform.processor()}, torch {capability}"
 
 
 def test_eval_only_reproduces_the_final_eval_return(algo, short_run):
