@@ -18,7 +18,7 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 
 # The help text: the lines that start with "#:", printed by usage
 #: usage: ./run.sh EXPERIMENT [options] [-- extra flags for every run]      ./run.sh gpu-check [--budget S] [--out DIR]
-#:        ./run.sh test [pytest args]    ./run.sh policies RUN_DIR ... OUT_DIR    ./run.sh bench [options] [-- FLAGS]
+#:        ./run.sh test [pytest args]    ./run.sh publish RUN_DIR ... RESULTS_DIR    ./run.sh bench [options] [-- FLAGS]
 #:
 #: Experiments (seeds 1..N; MuJoCo envs are -v4 unless --env-version 5):
 #:   table1      HalfCheetah Walker2d Hopper Humanoid Ant Swimmer x ddpg td3 ddpgpp, 10 seeds (Table 1)
@@ -33,10 +33,11 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 #:   hopper      Hopper at 1M (CleanRL's budget), 3 seeds: ddpgpp --propensity, td3, ddpgpp; at 300k the ablation
 #:               (--policy-frequency 2, --policy-noise 0.2, --no-actor-min-q) and ddpgpp --learning-rate 1e-3
 #:   mujoco1m    at 1M, 3 seeds: HalfCheetah and Walker2d x ddpgpp --propensity, td3, ddpgpp; Humanoid x those and
-#:               ddpg; ddpg on HalfCheetah, Walker2d, Hopper; td3 at CleanRL's settings on HalfCheetah (a diagnostic arm)
+#:               ddpg; ddpg on HalfCheetah, Walker2d, Hopper; td3 on HalfCheetah at CleanRL's settings (diagnostic)
 #:   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
-#: Other commands: test (python -m pytest -n 2 -q [pytest args]); policies (each run's final policy, what
-#: --eval-only needs, as OUT_DIR/<run>.pt, small enough to commit); gpu-check (the CUDA path in about 8 minutes,
+#: Other commands: test (python -m pytest -n 2 -q [pytest args]); publish (each finished run as the repository
+#: keeps it: RESULTS_DIR/runs/<run>/ its config.json, paths relative, and metrics.csv; RESULTS_DIR/policies/<run>.pt
+#: what --eval-only needs, small enough to commit, tools/publish.py); gpu-check (the CUDA path in about 8 minutes,
 #: tests/gpu_check.py; without CUDA its CPU half); bench (seed-steps per second of each file at K = 1 2 4 8 16
 #: seeds in one process, tools/bench.py: --env --rounds --steps --learning-starts --ks --batches --cleanrl DIR
 #: --against DIR, the files of another checkout timed in the same rounds).
@@ -441,7 +442,7 @@ case ${1:-} in
   test) shift; cd "$KIT"; exec "$PY" -m pytest -n 2 -q "$@" ;;
   bench) shift; cd "$KIT"; exec "$PY" tools/bench.py "$@" ;;
   gpu-check) shift; cd "$KIT"; exec "$PY" tests/gpu_check.py "$@" ;;
-  policies) shift; (($# >= 2)) || die "policies takes RUN_DIR ... OUT_DIR"; exec "$PY" "$KIT/tools/policies.py" "$@" ;;
+  publish) shift; (($# >= 2)) || die "publish takes RUN_DIR ... RESULTS_DIR"; exec "$PY" "$KIT/tools/publish.py" "$@" ;;
 esac
 parse_options "$@"
 build_grid

@@ -1,11 +1,14 @@
-"""The committed final policies (results/policies, written by `./run.sh policies`): each holds only what --eval-only
-needs, and evaluates as its run's final evaluation did. Every committed policy whose run folder is committed too
-(results/runs/<name>/metrics.csv) is checked, so a new one is covered as it lands."""
+"""The committed results (results/runs and results/policies, written by `./run.sh publish`): each record names its
+paths relative to the repository; each policy holds only what --eval-only needs, computes on any CPU the actions its
+probe recorded, and on the kind of CPU that made its run's final evaluation evaluates to that run's logged return.
+Every committed policy whose run folder is committed too is checked, so a new one is covered as it lands."""
 import csv
+import importlib.metadata
 import json
 import math
 import re
 
+import numpy as np
 import pytest
 import torch
 
@@ -14,16 +17,14 @@ from conftest import ROOT, load
 
 POLICIES, RUNS = ROOT / "results" / "policies", ROOT / "results" / "runs"
 COMMITTED = sorted(path.stem for path in POLICIES.glob("*.pt") if (RUNS / path.stem / "metrics.csv").is_file())
-# The fast suite checks the first seed of each run (env, method and flags: the name without __s<seed>), the slow one
-# the others too (each evaluation takes about 3-5 s on one core)
+# The fast suite evaluates the first seed of each run (env, method and flags: the name without __s<seed>), the slow
+# one the others too (each evaluation takes about 3-10 s on one core)
 FIRST_SEEDS = {re.sub(r"__s\d+$", "", name): name for name in reversed(COMMITTED)}.values()
-# How far an evaluation on another CPU may fall from the run's logged one: STANDARD_ERRORS standard errors of the
-# logged mean (std / sqrt(episodes)) plus RELATIVE of it (see the test's docstring for the measurements)
-STANDARD_ERRORS, RELATIVE = 4, 0.002
+KEEP = {"algo", "env", "hidden_size", "seed", "obs_dim", "act_dim", "step", "args", "actor", "cpu", "probe"}
 
 
-def algo_of(name):
-    return json.loads((RUNS / name / "config.json").read_text())["algo"]
+def config_of(name):
+    return json.loads((RUNS / name / "config.json").read_text())
 
 
 def evaluate(name, policy, episodes=None):
@@ -38,40 +39,75 @@ def load_policy(name):
     return torch.load(POLICIES / f"{name}.pt", map_location="cpu", weights_only=False)
 
 
-@pytest.mark.parametrize("name", [name if name in FIRST_SEEDS else pytest.param(name, marks=pytest.mark.slow)
-                                  for name in COMMITTED])
-def test_a_committed_policy_evaluates_as_its_run_did(name):
-    """--eval-only on the policy, with the run's seed's episodes at its one torch thread, gives the run's logged final
-    eval return to within 4 standard errors of its mean (std / sqrt(10)) plus 0.2 %; and the window excludes the
-    return of a policy that stands still (zero weights), so that a policy that does not hop (or run, or walk) fails.
-    On the CPU kind that trained them (Intel Xeon, AVX-512) the nine Hopper-v4 1M policies evaluate as logged.
-    Another CPU's rounding, amplified by MuJoCo over 1000 steps, moves the mean by about a standard error: measured
-    for all nine against their logged returns, on an AMD EPYC (as MKL's SSE4.2 path, emulated here with
-    MKL_ENABLE_INSTRUCTIONS=SSE4_2 ATEN_CPU_CAPABILITY=default, gives to the digit), MKL's AVX2 path, and at two
-    threads: at most 1.36 standard errors (td3 s1 on the AMD, 3400.41 for 3404.06 of std 8.48), relative deviations
-    from -12.2 % (td3 s2 at two threads, 2677.27 for 3050.85 of std 1100.45: an episode falls) to +1.44 %."""
-    policy = load_policy(name)
-    assert set(policy) == {"algo", "env", "hidden_size", "seed", "obs_dim", "act_dim", "step", "args", "actor"}
-    assert policy["algo"] == algo_of(name) and (POLICIES / f"{name}.pt").stat().st_size < 1_000_000
+def strings(value):
+    """Every string in a config, however deep."""
+    if isinstance(value, dict):
+        return [s for v in value.values() for s in strings(v)]
+    if isinstance(value, list):
+        return [s for v in value for s in strings(v)]
+    return [value] if isinstance(value, str) else []
+
+
+@pytest.mark.parametrize("name", sorted(path.parent.name for path in RUNS.glob("*/config.json")))
+def test_a_committed_record_names_its_paths_relative_to_the_repository(name):
+    """No string of a committed config.json (flags, argv, each resume's) names an absolute path, whole or as a flag's
+    --name=PATH: its run folder is under results/runs, its file the repository's."""
+    config = config_of(name)
+    assert not [s for s in strings(config) if re.search(r"(^|=)/", s)]
+    for part in [config, *config.get("resumes", [])]:
+        assert part["args"]["output_dir"] == "results/runs" and part["argv"][0] == f"{config['algo']}.py"
+        assert (ROOT / part["argv"][0]).is_file()
+
+
+@pytest.mark.parametrize("name", COMMITTED)
+def test_a_committed_policy_computes_its_probes_actions_on_any_cpu(name):
+    """The policy holds what --eval-only needs and no more (< 1 MB), is its run's final one, and its probe is the start
+    of the run's evaluation episode (the env's first observation, seeded seed + 100, which no CPU's rounding
+    touches); at the probe's observations its actor takes the probe's actions to float32 tolerance, whatever the CPU
+    (the same function as published, where a whole episode's return is not reproducible across CPUs)."""
+    policy, config = load_policy(name), config_of(name)
+    assert set(policy) == KEEP and (POLICIES / f"{name}.pt").stat().st_size < 1_000_000
+    assert policy["algo"] == config["algo"] and policy["env"] == config["args"]["env"]
     last = list(csv.DictReader(open(RUNS / name / "metrics.csv")))[-1]
     assert policy["step"] == int(last["step"]) == policy["args"]["total_timesteps"]
-    logged, std = float(last["eval_return"]), float(last["eval_std"])
-    tolerance = STANDARD_ERRORS * std / math.sqrt(policy["args"]["eval_episodes"]) + RELATIVE * abs(logged)
-    assert evaluate(name, policy)["eval_return"] == pytest.approx(logged, abs=tolerance)
     module = load(policy["algo"])
     env = module.make_env(policy["env"], policy["seed"] + 100)
-    still = module.Actor(policy["obs_dim"], policy["act_dim"], 8, env.action_space.low, env.action_space.high,
-                         generators(1))
-    torch.nn.init.zeros_(still.weights[-1]), torch.nn.init.zeros_(still.biases[-1])  # the middle of the box
-    [(standing, _, _)] = module.evaluate(still, [env], [policy["seed"]], 1)
-    assert abs(standing - logged) > tolerance
+    first = env.reset(seed=policy["seed"] + 100)[0]
+    obs, actions = (torch.as_tensor(policy["probe"][key]) for key in ("obs", "actions"))
+    assert len(obs) == len(actions) > 1 and np.allclose(obs[0], first, rtol=1e-5, atol=1e-6)
+    actor = module.Actor(policy["obs_dim"], policy["act_dim"], policy["hidden_size"], env.action_space.low,
+                         env.action_space.high, generators(1))
+    module.put_slice(actor.named_parameters(), policy["actor"], 0)
+    with torch.no_grad():
+        computed = actor(obs[None])[0]
+    assert torch.allclose(computed, actions, rtol=0, atol=1e-4 * float(actor.scale.max()))
+    assert not torch.allclose(actions[0], actions[-1], atol=1e-3)  # (a policy that moves, not one held still)
 
 
-@pytest.mark.parametrize("algo", sorted({algo_of(name) for name in COMMITTED}))
+@pytest.mark.parametrize("name", [name if name in FIRST_SEEDS else pytest.param(name, marks=pytest.mark.slow)
+                                  for name in COMMITTED])
+def test_a_committed_policy_evaluates_as_its_run_did_on_its_cpu_kind(name):
+    """On the kind of CPU that made the run's final evaluation (policy["cpu"], from its checkpoint; the same make,
+    model and torch instruction set, and the same torch, gymnasium, mujoco and numpy as the run's last segment),
+    --eval-only at one thread gives the logged final eval return to the digit (metrics.csv's 6 significant ones).
+    Elsewhere MuJoCo amplifies another CPU's float rounding over 1000 steps (-8.3 % to +1.4 % measured on committed
+    policies): skipped, the probe test above holds there."""
+    policy, config = load_policy(name), config_of(name)
+    module, segment = load(policy["algo"]), [config, *config.get("resumes", [])][-1]
+    here = {"cpu": module.cpu_kind(), **{key: importlib.metadata.version(key)
+                                         for key in ("torch", "gymnasium", "mujoco", "numpy")}}
+    made = {"cpu": policy["cpu"], **{key: segment[key] for key in ("torch", "gymnasium", "mujoco", "numpy")}}
+    if made != here:
+        pytest.skip(f"made on {made}, here {here}" if policy["cpu"] else "the run did not record its CPU's kind")
+    last = list(csv.DictReader(open(RUNS / name / "metrics.csv")))[-1]
+    assert f"{evaluate(name, policy)['eval_return']:.6g}" == last["eval_return"]
+
+
+@pytest.mark.parametrize("algo", sorted({config_of(name)["algo"] for name in COMMITTED}))
 def test_evaluating_a_committed_policy_twice_gives_the_same_result(algo):
     """On one machine the evaluation is deterministic: the same policy twice gives exactly the same returns (the
     first committed policy of each file, two episodes: the first rounding that differed would show)."""
-    name = next(name for name in COMMITTED if algo_of(name) == algo)
+    name = next(name for name in COMMITTED if config_of(name)["algo"] == algo)
     first, second = (evaluate(name, load_policy(name), episodes=2) for _ in range(2))
     assert first.keys() == second.keys() and all(math.isnan(first[key]) and math.isnan(second[key])
                                                  or first[key] == second[key] for key in first)

@@ -493,24 +493,44 @@ def test_a_grid_whose_checkpoints_do_not_fit_on_the_disk_is_refused(tmp_path):
         subprocess.run(["umount", str(disk)])
 
 
-def test_policies_keep_what_eval_only_needs_and_reproduce_the_logged_return(tmp_path):
-    """./run.sh policies RUN OUT: the final actor and its metadata alone (no buffer, critics, targets or optimizer
-    state), which --eval-only evaluates to the run's logged final return, seeded from the policy's seed."""
-    td3 = load("td3")
+def test_publish_keeps_the_records_with_relative_paths_and_what_eval_only_needs(tmp_path):
+    """./run.sh publish RUN RESULTS: RESULTS/runs/RUN gets the run's metrics.csv and its config.json with every path
+    relative to the repository (RESULTS's parent), a resume's too: its --output-dir as results/runs, its file by name;
+    RESULTS/policies/RUN.pt the final actor and its metadata alone (no buffer, critics, targets or optimizer state), the
+    CPU's kind and a probe, which --eval-only evaluates to the run's logged final return, seeded from the policy's seed.
+    A folder that is not a finished run, or a record naming a path outside its run's folder and the kit, is refused in
+    one line."""
     flags = ["--env", "Pendulum-v1", "--hidden-size", "32", "--batch-size", "32", "--threads", "1",
-             "--eval-episodes", "2"]
-    td3.main([*flags, "--total-timesteps", "600", "--learning-starts", "300", "--seed", "7", "--output-dir",
-              str(tmp_path), "--run-name", "r"])
-    out = run_sh("policies", tmp_path / "r", tmp_path / "policies").stdout
-    policy = tmp_path / "policies" / "r.pt"
-    assert out.strip() == f"{policy}: td3, Pendulum-v1, seed 7, step 600"
+             "--eval-episodes", "2", "--seed", "7", "--learning-starts", "300"]
+    out, results = tmp_path / "elsewhere" / "runs", tmp_path / "results"
+    for steps, more in ((400, ["--output-dir", str(out), "--run-name", "r"]), (600, ["--resume", f"{out}/r/model.pt"])):
+        run = run_child([sys.executable, str(ROOT / "td3.py"), *flags, "--total-timesteps", str(steps), *more], 120)
+        assert run.returncode == 0, run.stderr
+    stdout = run_sh("publish", out / "r", results).stdout
+    policy = results / "policies" / "r.pt"
+    assert stdout.strip() == f"{policy}: td3, Pendulum-v1, seed 7, step 600; {results / 'runs' / 'r'}"
+    config = json.loads((results / "runs" / "r" / "config.json").read_text())
+    assert (results / "runs" / "r" / "metrics.csv").read_bytes() == (out / "r" / "metrics.csv").read_bytes()
+    assert config["argv"][0] == config["resumes"][0]["argv"][0] == "td3.py" and len(config["resumes"]) == 1
+    assert config["args"]["output_dir"] == "results/runs"  # (a resume's is unused: its --resume names the folder)
+    assert config["resumes"][0]["args"]["resume"] == "results/runs/r/model.pt"
+    assert "results/runs/r/model.pt" in config["resumes"][0]["argv"] and str(tmp_path) not in json.dumps(config)
     saved = torch.load(policy, weights_only=False)
-    assert set(saved) == {"algo", "env", "hidden_size", "seed", "obs_dim", "act_dim", "step", "args", "actor"}
-    assert policy.stat().st_size < (tmp_path / "r" / "model.pt").stat().st_size / 4
-    logged = float(read_metrics(tmp_path / "r" / "metrics.csv")[-1]["eval_return"])
-    evaluated = td3.main([*flags, "--eval-only", "--checkpoint", str(policy)])["eval_return"]
-    assert evaluated == pytest.approx(logged, abs=5e-3)
-    assert run_sh("policies", tmp_path / "r", check=False).returncode == 1
+    assert set(saved) == {"algo", "env", "hidden_size", "seed", "obs_dim", "act_dim", "step", "args", "actor", "cpu",
+                          "probe"}
+    assert saved["cpu"] == load("td3").cpu_kind() and saved["probe"]["obs"].shape == (50, 3)
+    assert policy.stat().st_size < (out / "r" / "model.pt").stat().st_size / 4
+    logged = read_metrics(out / "r" / "metrics.csv")[-1]["eval_return"]
+    evaluated = run_child([sys.executable, str(ROOT / "td3.py"), *flags[:-4], "--eval-only", "--checkpoint",
+                           str(policy)], 60).stdout
+    assert f"eval return {float(logged):.2f} " in evaluated and "episodes of seed 7" in evaluated
+    record = json.loads((out / "r" / "config.json").read_text())
+    (out / "r" / "config.json").write_text(json.dumps({**record, "args": {**record["args"], "checkpoint": "/x.pt"}}))
+    for folder, reason in ((out / "r", f"{out / 'r'}/config.json names /x.pt, outside its run's folder and the kit"),
+                           (tmp_path, f"{tmp_path} is not a run folder with config.json, metrics.csv and model.pt")):
+        refused = run_sh("publish", folder, results, check=False)
+        assert refused.returncode == 1 and refused.stderr == f"run.sh: error: {reason}\n"
+    assert run_sh("publish", out / "r", check=False).returncode == 1
 
 
 # A grid that no disk holds: smoke's seeds with 10^13-row buffers (720 TB of checkpoints), sized and never run
@@ -542,13 +562,13 @@ def bare_python(folder):
     return path
 
 
-@pytest.mark.parametrize("command", ["dry run", "run", "bench", "policies"])
+@pytest.mark.parametrize("command", ["dry run", "run", "bench", "publish"])
 def test_a_python_without_the_kits_packages_is_told_in_one_line(tmp_path, command):
     """PYTHON=a Python that lacks torch and the rest: one line naming it, what it lacks and how to install them, or to
     point PYTHON at another; no traceback, and no folder made."""
     out = tmp_path / "runs"
     args = {"dry run": ["smoke", "--dry-run", "--output-dir", out], "run": ["smoke", "--output-dir", out],
-            "bench": ["bench"], "policies": ["policies", tmp_path / "run", out]}[command]
+            "bench": ["bench"], "publish": ["publish", tmp_path / "run", out]}[command]
     result = run_sh(*args, env={"PYTHON": str(bare_python(tmp_path))}, check=False)
     lines = result.stderr.splitlines()
     assert result.returncode == 1 and len(lines) == 1, result.stderr
