@@ -57,7 +57,8 @@ class Args:
     eval_episodes: int = flag(10, "episodes of each evaluation, episode i seeded seed + 100 + i", "[1, inf)")
     log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
     device: str = flag("auto", "auto, cpu, cuda or cuda:N")
-    threads: int = flag(0, "torch CPU threads (0: torch's default)", "[0, 1024]")
+    threads: int = flag(1, "torch CPU threads (0: torch's default, one per core, which two runs at once oversubscribe)",
+                        "[0, 1024]")
     check_resources: bool = flag(True, "refuse a run needing over 0.9 of free memory or disk; hold its buffer at once")
     torch_deterministic: bool = flag(False,
                                      "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
