@@ -7,6 +7,9 @@ Twin critics and their targets; target y = r + gamma (1-d) min(Q1', Q2') at the 
 action plus clipped noise (target policy smoothing); the actor and the targets updated on every
 second critic update (delayed policy updates), the actor maximising Q1.
 Defaults are the DDPG++ paper's Appendix A; gamma, tau and the buffer size are TD3's.
+One departure from Algorithm 1: one update per env step after the burn-in, interleaved with collection,
+not a whole trajectory of T steps then T updates. Appendix A's per-env settings (learning starts 10000
+on HalfCheetah and Ant, learning rate 1e-4 on Humanoid) are run.sh's to apply, not these defaults.
 Every network has a leading seed axis: --num-seeds K trains K independent seeds in lockstep, one
 batched matmul per layer for all of them; no gradient, Adam state or statistic mixes between seeds.
 """
@@ -33,7 +36,7 @@ def flag(default, help, domain=None):
 
 
 @dataclass
-class Args:
+class Args:  # the algorithm's flags; the plumbing's, in Flags below main, follow them
     env: str = flag("Hopper-v4", "gymnasium env id with a bounded Box action space (also --env-id)")
     seed: int = flag(1, "seed of the first run: its networks, random streams, envs and action spaces (--eval-only: "
                         "the checkpoint's unless given)", "[0, inf)")
@@ -55,82 +58,29 @@ class Args:
     noise_clip: float = flag(0.5, "clip of the target policy smoothing noise, in units of (high-low)/2", "[0, inf)")
     eval_every: int = flag(5000, "steps between deterministic evaluations", "[1, inf)")
     eval_episodes: int = flag(10, "episodes of each evaluation, episode i seeded seed + 100 + i", "[1, inf)")
-    log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
-    device: str = flag("auto", "auto, cpu, cuda or cuda:N")
-    threads: int = flag(1, "torch CPU threads (0: torch's default, one per core, which two runs at once oversubscribe)",
-                        "[0, 1024]")
-    check_resources: bool = flag(True, "refuse a run needing over 0.9 of free memory or disk; hold its buffer at once")
-    torch_deterministic: bool = flag(False,
-                                     "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
-    output_dir: str = flag("runs", "folder that holds the run folders")
-    run_name: str = flag("", "name of each run folder, {seed} filled in (default: env__algo__{seed}__time)")
-    exp_name: str = flag("", "experiment this run belongs to, for grouping in plots (default: the algorithm)")
-    save_model: bool = flag(True, "write model.pt at the end of the run and when stopped")
-    checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: only at the end)", "[0, inf)")
-    save_buffer: bool = flag(True,
-                             "keep the replay buffer with the checkpoint, each time only the rows added since the last")
-    resume: str = flag("", "continue the run of this model.pt ({seed} in the path: each seed's), appending to its logs")
-    stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)",
-                                "[0, --total-timesteps]")
-    checkpoint: str = flag("", "model.pt to load for --eval-only")
-    eval_only: bool = flag(False, "evaluate --checkpoint and exit")
-    capture_video: bool = flag(False, "write a GIF of one evaluation episode at the end (MuJoCo needs EGL or OSMesa)")
-    tensorboard: bool = flag(False, "also log to tensorboard (needs tensorboard)")
-    track: bool = flag(False, "also log to Weights & Biases (needs wandb)")
-    wandb_project: str = flag("ddpgpp-kit", "Weights & Biases project for --track")
-    compile: bool = flag(False, "torch.compile the update and the policy (experimental)")
-    cudagraphs: bool = flag(False, "with --compile on CUDA, capture the update in CUDA graphs (experimental)")
-
-
-# ---------------------------------------------------------------------------------------------
-# Environment: one plain env per seed, reset by the loop, so no final -> reset transition is ever stored
-# ---------------------------------------------------------------------------------------------
-def make_env(env_id, seed, render_mode=None):
-    """The env, seeded: its first reset, its action and observation spaces."""
-    try:
-        if env_id not in gym.registry and importlib.util.find_spec("gymnasium_robotics"):
-            import gymnasium_robotics  # its envs (AdroitHandDoor-v1, ...) register on import
-            gym.register_envs(gymnasium_robotics)
-        env = gym.make(env_id, render_mode=render_mode) if render_mode else gym.make(env_id)
-    except Exception as error:  # an unknown id, one gymnasium cannot parse, a missing dependency
-        fail(f"unknown env {env_id!r}, or one that cannot be made here ({type(error).__name__}: {error})")
-    if isinstance(env.observation_space, gym.spaces.Dict):
-        env = gym.wrappers.FlattenObservation(env)
-    space = env.action_space
-    if not isinstance(space, gym.spaces.Box):
-        fail(f"{env_id} has a {type(space).__name__} action space; these algorithms need a Box")
-    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
-        fail(f"{env_id} has an unbounded Box action space; these algorithms need finite low and high")
-    model = getattr(env.unwrapped, "model", None)  # MuJoCo: render from the model's camera that follows the body,
-    if render_mode and model is not None and "track" in [model.camera(i).name for i in range(model.ncam)]:
-        env.unwrapped.mujoco_renderer.camera_id = model.camera("track").id  # (gymnasium 1.4's default one stays put)
-    env.reset(seed=seed)
-    env.action_space.seed(seed), env.observation_space.seed(seed)
-    return env
 
 
 # ---------------------------------------------------------------------------------------------
 # Networks: the actor mu_theta and the critics Q_phi, 256-256 MLPs (Appendix A). Each seed's weights sit on a
-# leading seed axis, so one batched matmul per layer (torch.baddbmm) evaluates every seed at once
+# leading seed axis, so one batched matmul per layer (torch.baddbmm) evaluates every seed at once.
+# Shapes: S seeds, N critics per seed, B the minibatch; the critics give (S, N, B), the actor (S, B, act_dim)
 # ---------------------------------------------------------------------------------------------
-def stacked_layers(sizes, rngs, n=None):
-    """The layers of an MLP of `sizes` for each seed (n copies per seed if n is given), each initialised like
-    nn.Linear from its own seed's generator: weights (seeds, [n,] fan_in, fan_out), biases (seeds, [n,] 1, fan_out)."""
+def stacked_layers(sizes, rngs, n=None):  # one seed: [nn.Linear(i, o) for i, o in zip(sizes, sizes[1:])]
+    """The layers of an MLP of `sizes` for each seed (N = n copies per seed if n is given), each initialised like
+    nn.Linear from its own seed's generator: weights (S, [N,] fan_in, fan_out), biases (S, [N,] 1, fan_out)."""
     weights, biases = nn.ParameterList(), nn.ParameterList()
     copies = () if n is None else (n,)
     for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-        bound = 1 / math.sqrt(fan_in)
-        uniform = lambda *shape: torch.stack([torch.empty(*copies, *shape, device=g.device)
-                                              .uniform_(-bound, bound, generator=g) for g in rngs])
-        weights.append(nn.Parameter(uniform(fan_in, fan_out)))
-        biases.append(nn.Parameter(uniform(1, fan_out)))
+        bound = 1 / math.sqrt(fan_in)  # nn.Linear's U(-1/sqrt(fan_in), 1/sqrt(fan_in)), weights then biases
+        weights.append(nn.Parameter(uniform(rngs, bound, *copies, fan_in, fan_out)))
+        biases.append(nn.Parameter(uniform(rngs, bound, *copies, 1, fan_out)))
     return weights, biases
 
 
-def mlp(weights, biases, h):
-    """h (stack, batch, in) through the layers, ReLU between: h @ w + b for every member of the stack at once."""
+def mlp(weights, biases, h):  # one seed: nn.Sequential(nn.Linear, nn.ReLU, nn.Linear, nn.ReLU, nn.Linear)(h)
+    """h (stack, B, in) through the layers, ReLU between: h @ w + b for every member of the stack at once."""
     for i, (w, b) in enumerate(zip(weights, biases)):
-        h = torch.baddbmm(b, h, w)  # (stack, batch, out)
+        h = torch.baddbmm(b, h, w)  # (stack, B, out), the stack S or S * N; w is nn.Linear's weight transposed
         if i < len(weights) - 1:
             h = torch.relu(h)
     return h
@@ -138,7 +88,7 @@ def mlp(weights, biases, h):
 
 class Actor(nn.Module):
     """mu_theta(x) of each seed: a deterministic policy, tanh squashed into [low, high].
-    (seeds, batch, obs_dim) -> (seeds, batch, act_dim)."""
+    (S, B, obs_dim) -> (S, B, act_dim)."""
 
     def __init__(self, obs_dim, act_dim, hidden, low, high, rngs):
         super().__init__()
@@ -152,22 +102,22 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """n independent Q-networks Q_1..Q_n(x, u) per seed, each an MLP on [x, u].
-    (seeds, batch, obs_dim), (seeds, batch, act_dim) -> (seeds, n, batch)."""
+    """N = n independent Q-networks Q_1..Q_N(x, u) per seed, each an MLP on [x, u].
+    (S, B, obs_dim), (S, B, act_dim) -> (S, N, B)."""
 
     def __init__(self, obs_dim, act_dim, hidden, n, rngs):
         super().__init__()
         self.weights, self.biases = stacked_layers([obs_dim + act_dim, hidden, hidden, 1], rngs, n)
 
-    def forward(self, obs, action, first=None):
-        """Q_1..Q_n(x, u) of each seed; first=k evaluates only Q_1..Q_k. The seeds' n critics run as one stack of
-        seeds * n MLPs, critic i of seed s at s * n + i."""
+    def forward(self, obs, action, first=None):  # one seed: torch.stack([q(torch.cat([obs, action], -1)) for q in qs])
+        """Q_1..Q_N(x, u) of each seed; first=k evaluates only Q_1..Q_k. The seeds' N critics run as one stack of
+        S * N MLPs, critic i of seed s at s * N + i."""
         seeds, n = obs.shape[0], first or self.weights[0].shape[1]
-        h = torch.cat([obs, action], -1)  # [x, u]: (seeds, batch, in)
-        h = h[:, None].expand(-1, n, -1, -1).flatten(0, 1)  # the same [x, u] for each critic: (seeds * n, batch, in)
-        weights = [w[:, :n].flatten(0, 1) for w in self.weights]  # (seeds, n, in, out) -> (seeds * n, in, out)
-        biases = [b[:, :n].flatten(0, 1) for b in self.biases]  # (seeds, n, 1, out) -> (seeds * n, 1, out)
-        return mlp(weights, biases, h).view(seeds, n, -1)  # (seeds * n, batch, 1) -> (seeds, n, batch)
+        h = torch.cat([obs, action], -1)  # [x, u]: (S, B, in)
+        h = h[:, None].expand(-1, n, -1, -1).flatten(0, 1)  # the same [x, u] for each critic: (S * N, B, in)
+        weights = [w[:, :n].flatten(0, 1) for w in self.weights]  # (S, N, in, out) -> (S * N, in, out)
+        biases = [b[:, :n].flatten(0, 1) for b in self.biases]  # (S, N, 1, out) -> (S * N, 1, out)
+        return mlp(weights, biases, h).view(seeds, n, -1)  # (S * N, B, 1) -> (S, N, B)
 
 
 class Agent(NamedTuple):
@@ -181,9 +131,9 @@ class Agent(NamedTuple):
 
 
 def make_agent(args, obs_dim, act_dim, low, high, rngs):
-    """Initialise the actor mu_theta, the critics Q_phi1, Q_phi2 and their targets (copies), and Adam for each."""
+    """Initialise the actor mu_theta, the N critics Q_phi_1..Q_phi_N and their targets (copies), and Adam for each."""
     actor = Actor(obs_dim, act_dim, args.hidden_size, low, high, rngs)
-    critic = Critic(obs_dim, act_dim, args.hidden_size, 2, rngs)
+    critic = Critic(obs_dim, act_dim, args.hidden_size, 2, rngs)  # N = 2: twin critics
     actor_target, critic_target = (copy.deepcopy(net).requires_grad_(False) for net in (actor, critic))  # frozen
     fused = {"fused": True} if rngs[0].device.type in ("cpu", "cuda") else {"foreach": True}
     return Agent(actor, critic, actor_target, critic_target,
@@ -191,8 +141,13 @@ def make_agent(args, obs_dim, act_dim, low, high, rngs):
                  torch.optim.Adam(critic.parameters(), lr=args.learning_rate, **fused))
 
 
+def uniform(rngs, bound, *shape):
+    """A U(-bound, bound) draw of `shape` for each seed from its own generator: (S, *shape)."""
+    return torch.stack([torch.empty(shape, device=g.device).uniform_(-bound, bound, generator=g) for g in rngs])
+
+
 def randn(rngs, *shape):
-    """A standard normal draw of `shape` for each seed from its own generator: (seeds, *shape)."""
+    """A standard normal draw of `shape` for each seed from its own generator: (S, *shape)."""
     return torch.stack([torch.randn(shape, generator=g, device=g.device) for g in rngs])
 
 
@@ -242,13 +197,14 @@ class ReplayBuffer:
 def td_target(batch, actor_target, critic_target, gamma, policy_noise=0.0, noise_clip=0.5, rngs=None):
     """Step 2: y = r + gamma (1 - d) min(Q1'(x', u'), Q2'(x', u')) at u' = mu'(x'), plus clipped noise from each
     seed's generator where policy_noise > 0 (target policy smoothing). d is termination only: a time-limit
-    truncation bootstraps. (seeds, batch)."""
+    truncation bootstraps. (S, B)."""
     with torch.no_grad():
         next_action = actor_target(batch.next_obs)
         if policy_noise > 0:  # target policy smoothing (TD3)
             noise = (randn(rngs, *next_action.shape[1:]) * policy_noise).clamp(-noise_clip, noise_clip)
             next_action = (next_action + noise * actor_target.scale).clamp(actor_target.low, actor_target.high)
-        q_next = critic_target(batch.next_obs, next_action).min(1).values
+        q1, q2 = critic_target(batch.next_obs, next_action).unbind(1)  # Q1'(x', u'), Q2'(x', u'): (S, B) each
+        q_next = torch.min(q1, q2)
         return batch.rewards + gamma * (1 - batch.dones) * q_next
 
 
@@ -297,8 +253,9 @@ def update(agent, batch, update_actor, args, rngs):
 @torch.no_grad()
 def act(actor, obs, noise=0.0, rngs=None):
     """mu(x) + N(0, (noise * scale)^2) for each seed, the noise from its own generator, clipped to [low, high];
-    noise=0 is the deterministic policy. obs (seeds, obs_dim) -> actions (seeds, act_dim), as numpy."""
-    action = actor(torch.as_tensor(obs, dtype=torch.float32, device=actor.low.device)[:, None])[:, 0]
+    noise=0 is the deterministic policy. obs (S, obs_dim) -> actions (S, act_dim), as numpy."""
+    obs = torch.as_tensor(obs, dtype=torch.float32, device=actor.low.device)
+    action = actor(obs.unsqueeze(1)).squeeze(1)  # each seed's state as a batch of B = 1: (S, 1, obs_dim)
     if noise > 0:
         action = (action + randn(rngs, action.shape[-1]) * noise * actor.scale).clamp(actor.low, actor.high)
     return action.cpu().numpy()
@@ -338,18 +295,22 @@ def main(argv=None):
     device = torch.device(pick_device(args))
     set_up_torch(args)  # its threads, determinism, denormals
 
-    envs = [make_env(args.env, seed) for seed in seeds]
+    envs = [make_env(args.env, seed) for seed in seeds]  # one plain env per seed: the loop resets it
     eval_envs = [make_env(args.env, seed + 100) for seed in seeds]
     obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
     rngs = [torch.Generator(device).manual_seed(seed) for seed in seeds]  # each seed's own random stream
     agent = make_agent(args, obs_dim, act_dim, envs[0].action_space.low, envs[0].action_space.high, rngs)
     if args.eval_only:
         return evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim)
-    # The plumbing, one piece at a time: checkpoints (and --resume's), the sized buffer D, the run folders' logs
-    checkpoints = Checkpoints(args, seeds, obs_dim, act_dim)
-    buffer = allocate_buffer(args, agent, seeds, obs_dim, act_dim, device)
-    logs = Logs(args, seeds, device, checkpoints)
-    start_step, updates, refill = checkpoints.restore(agent, buffer, rngs, envs)
+    checkpoints = Checkpoints(args, seeds, obs_dim, act_dim)  # the run's, and --resume's (loaded, checked)
+    # The replay buffer D, of at most --total-timesteps rows (its ring cannot wrap sooner), once the run is sized
+    with allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):  # (refused here if it would not fit)
+        buffer = ReplayBuffer(len(seeds), min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device,
+                              hold=args.check_resources)
+    logs = Logs(args, seeds, device, checkpoints)  # the run folders
+    start_step, updates, refill = 0, 0, False  # a fresh run: no step taken, no update made, D empty
+    if args.resume:  # --resume: the checkpoint's networks, random streams, D (or none: refill), step and updates
+        start_step, updates, refill = checkpoints.restore(agent, buffer, rngs, envs)
     update_after = start_step + args.learning_starts if refill else args.learning_starts
     policy, update_step = agent.actor, update
     if args.compile:  # opt-in; measured no faster on a 2-core CPU after a ~20 s compile (docs/speed.md)
@@ -405,7 +366,7 @@ def main(argv=None):
 # =============================================================================================
 # Plumbing: flags, run folders, logs, checkpoints and resume, memory and disk, signals, video. None of it is
 # the algorithm: a reader can stop here. Each piece says what it keeps and what it promises; the optional ones
-# (Trackers, record_video, the sizing in allocate_buffer) can be dropped by deleting them and their one call.
+# (Trackers, record_video, the sizing in allocate_buffer) can be dropped by deleting them and their one use.
 # =============================================================================================
 # The plumbing's own imports: the algorithm above needs none of them
 import argparse
@@ -441,6 +402,35 @@ HELD = {}  # the run folders' .lock files this process holds, open: path -> file
 
 # Flags: parsing and checking. Promise: bad input ends the run with one line on stderr and exit status 1, before
 # any folder is made or any step taken.
+@dataclass
+class Flags(Args):  # every flag: the algorithm's (Args), then the plumbing's; parse_args gives them as one object
+    log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
+    device: str = flag("auto", "auto, cpu, cuda or cuda:N")
+    threads: int = flag(1, "torch CPU threads (0: torch's default, one per core, which two runs at once oversubscribe)",
+                        "[0, 1024]")
+    check_resources: bool = flag(True, "refuse a run needing over 0.9 of free memory or disk; hold its buffer at once")
+    torch_deterministic: bool = flag(False,
+                                     "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
+    output_dir: str = flag("runs", "folder that holds the run folders")
+    run_name: str = flag("", "name of each run folder, {seed} filled in (default: env__algo__{seed}__time)")
+    exp_name: str = flag("", "experiment this run belongs to, for grouping in plots (default: the algorithm)")
+    save_model: bool = flag(True, "write model.pt at the end of the run and when stopped")
+    checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: only at the end)", "[0, inf)")
+    save_buffer: bool = flag(True,
+                             "keep the replay buffer with the checkpoint, each time only the rows added since the last")
+    resume: str = flag("", "continue the run of this model.pt ({seed} in the path: each seed's), appending to its logs")
+    stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)",
+                                "[0, --total-timesteps]")
+    checkpoint: str = flag("", "model.pt to load for --eval-only")
+    eval_only: bool = flag(False, "evaluate --checkpoint and exit")
+    capture_video: bool = flag(False, "write a GIF of one evaluation episode at the end (MuJoCo needs EGL or OSMesa)")
+    tensorboard: bool = flag(False, "also log to tensorboard (needs tensorboard)")
+    track: bool = flag(False, "also log to Weights & Biases (needs wandb)")
+    wandb_project: str = flag("ddpgpp-kit", "Weights & Biases project for --track")
+    compile: bool = flag(False, "torch.compile the update and the policy (experimental)")
+    cudagraphs: bool = flag(False, "with --compile on CUDA, capture the update in CUDA graphs (experimental)")
+
+
 class Parser(argparse.ArgumentParser):
     def error(self, message):  # a mistyped flag: one line, not argparse's whole usage block
         fail(f"{message} (usage: {self.prog} [flags]; see --help)")
@@ -449,7 +439,7 @@ class Parser(argparse.ArgumentParser):
 def parse_args(argv=None):
     parser = Parser(prog=Path(__file__).name, description=__doc__.split("\n\n")[0],
                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(Args):
+    for f in dataclasses.fields(Flags):
         names = ["--" + f.name.replace("_", "-")] + (["--env-id"] if f.name == "env" else [])
         if f.type is bool:
             parser.add_argument(*names, action=argparse.BooleanOptionalAction, default=f.default,
@@ -457,7 +447,7 @@ def parse_args(argv=None):
         else:
             domain = f" (in {f.metadata['domain']})" if f.metadata["domain"] else ""
             parser.add_argument(*names, type=f.type, default=f.default, help=f.metadata["help"] + domain)
-    args = Args(**vars(parser.parse_args(argv)))
+    args = Flags(**vars(parser.parse_args(argv)))
     args.seed_given = parser.parse_args(argv, argparse.Namespace(seed=None)).seed is not None  # (for --eval-only)
     args.exp_name = args.exp_name or ALGO
     return args
@@ -478,9 +468,9 @@ def in_domain(value, domain, args):
 
 
 def check_args(args):
-    """Every flag against its domain (the intervals in Args) and the combinations that cannot work: the first
+    """Every flag against its domain (the intervals in Flags) and the combinations that cannot work: the first
     bad one ends the run with one line, before any folder is made or any step taken."""
-    for f in dataclasses.fields(Args):
+    for f in dataclasses.fields(Flags):
         value, domain = getattr(args, f.name), f.metadata["domain"]
         if domain and not in_domain(value, domain, args):
             fail(f"--{f.name.replace('_', '-')} must be in {domain}, got {value!r}")
@@ -513,6 +503,31 @@ def check_args(args):
                                   (a.capture_video, "--capture-video", "imageio")):
         if wanted and importlib.util.find_spec(package) is None:
             fail(f"{name} needs the {package} package: pip install {package}")
+
+
+# Envs: one plain env per seed, reset by the loop, so no final -> reset transition is ever stored; a bad one: one line
+def make_env(env_id, seed, render_mode=None):
+    """The env, seeded: its first reset, its action and observation spaces."""
+    try:
+        if env_id not in gym.registry and importlib.util.find_spec("gymnasium_robotics"):
+            import gymnasium_robotics  # its envs (AdroitHandDoor-v1, ...) register on import
+            gym.register_envs(gymnasium_robotics)
+        env = gym.make(env_id, render_mode=render_mode) if render_mode else gym.make(env_id)
+    except Exception as error:  # an unknown id, one gymnasium cannot parse, a missing dependency
+        fail(f"unknown env {env_id!r}, or one that cannot be made here ({type(error).__name__}: {error})")
+    if isinstance(env.observation_space, gym.spaces.Dict):
+        env = gym.wrappers.FlattenObservation(env)
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box):
+        fail(f"{env_id} has a {type(space).__name__} action space; these algorithms need a Box")
+    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+        fail(f"{env_id} has an unbounded Box action space; these algorithms need finite low and high")
+    model = getattr(env.unwrapped, "model", None)  # MuJoCo: render from the model's camera that follows the body,
+    if render_mode and model is not None and "track" in [model.camera(i).name for i in range(model.ncam)]:
+        env.unwrapped.mujoco_renderer.camera_id = model.camera("track").id  # (gymnasium 1.4's default one stays put)
+    env.reset(seed=seed)
+    env.action_space.seed(seed), env.observation_space.seed(seed)
+    return env
 
 
 # Run folders. Promise: one writer a folder: a process holds each of its run folders' .lock (flock) until its run
@@ -831,9 +846,7 @@ class Checkpoints:
 
     def restore(self, agent, buffer, rngs, envs):
         """Each seed's networks, optimizers, random streams and buffer from its --resume checkpoint; returns the step,
-        the update count, and whether the buffer must be refilled (a checkpoint without one); (0, 0, False) without."""
-        if not self.loaded:
-            return 0, 0, False
+        the update count, and whether the buffer must be refilled (a checkpoint without one)."""
         for k, ckpt in enumerate(self.loaded):
             load_state(ckpt, k, agent, rngs[k], envs[k])
         saved = [ckpt["buffer"] for ckpt in self.loaded]
@@ -1087,12 +1100,15 @@ def plan(argv):
 
 
 def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
-    """The replay buffer, of at most --total-timesteps rows (the ring cannot wrap sooner). With --check-resources, a run
-    whose peak (needs) is over MARGIN of the free memory or disk is refused in one line; else the buffer's pages are
-    written at once, under a lock: runs started at one moment check one after the other."""
+    """The sizing before main makes D: with --check-resources, a run whose peak (needs) is over MARGIN of the free
+    memory or disk is refused in one line; else a lock that main holds while it makes D, its pages written at once
+    (hold), so that runs started at one moment check one after the other. An error making D is one line too."""
     (memory, disk), folders = needs(args, agent, obs_dim, act_dim), run_dirs(args, seeds)
     rows, gb = min(args.buffer_size, args.total_timesteps), lambda n: f"{n / 1e9:.2f} GB"
-    with open(os.open(Path(tempfile.gettempdir()) / "ddpg-kit.lock", os.O_RDONLY | os.O_CREAT, 0o666)) as lock:
+    with contextlib.ExitStack() as held:  # (closed here if the run is refused, else as main has made D)
+        lock = held.enter_context(open(os.open(Path(tempfile.gettempdir()) / "ddpg-kit.lock",
+                                               os.O_RDONLY | os.O_CREAT, 0o666)))
+        held.push(lambda kind, error, _: kind in (RuntimeError, MemoryError) and fail(f"cannot allocate D: {error}"))
         if args.check_resources and os.name == "posix":
             import fcntl
             fcntl.flock(lock, fcntl.LOCK_EX)  # released as the file closes
@@ -1109,10 +1125,7 @@ def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
             fail(f"the run's checkpoints need {gb(disk)} more disk (model.pt, replay buffer chunks), over "
                  f"{MARGIN:.0%} of the {gb(shutil.disk_usage(there).free)} free under {there}: use --no-save-buffer, "
                  "a smaller --buffer-size or another --output-dir (or --no-check-resources)")
-        try:
-            return ReplayBuffer(len(seeds), rows, obs_dim, act_dim, device, hold=args.check_resources)
-        except (RuntimeError, MemoryError) as error:
-            fail(f"cannot allocate the replay buffer: {error}")
+        return held.pop_all()
 
 
 # Signals: Ctrl-C and SIGTERM end the run at the end of a step, with a checkpoint.

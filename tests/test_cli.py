@@ -24,7 +24,7 @@ from algo_helpers import FAST, PAPER_DEFAULTS, error_of, load_ckpt, read_metrics
 from conftest import ALGOS, KIT_DIR, ROOT, load
 
 # The flags of each file, read once at collection, so that no case is generated for a flag a file lacks
-FIELDS = {name: {f.name: f for f in dataclasses.fields(load(name).Args)} for name in ALGOS}
+FIELDS = {name: {f.name: f for f in dataclasses.fields(load(name).Flags)} for name in ALGOS}  # Args' and the rest
 
 # The columns of metrics.csv, as documented
 COLUMNS = ["step", "time", "sps", "train_return", "train_length", "train_episodes", "eval_return", "eval_std",
@@ -73,7 +73,7 @@ def test_help_lists_every_flag_with_its_help_default_and_domain(algo, capsys, mo
         elif entries and line.startswith("   "):
             entries[-1] += line
     entries = [" ".join(entry.split()) for entry in entries]
-    for f in dataclasses.fields(algo.Args):
+    for f in dataclasses.fields(algo.Flags):
         flag = "--" + f.name.replace("_", "-")
         names = f"{flag}, --no-{flag[2:]}" if f.type is bool else f"{flag} {f.name.upper()}"
         [entry] = [entry for entry in entries if entry.startswith(names + " ") or entry.startswith(names + ",")]
@@ -246,7 +246,7 @@ def per_file(cases, flags_of):
 
 def test_every_numeric_flag_declares_the_specified_domain(algo):
     """The domains in Args are the specified ones (the cases below are built from the specification)."""
-    declared = {f.name: f.metadata["domain"] for f in dataclasses.fields(algo.Args) if f.metadata["domain"]}
+    declared = {f.name: f.metadata["domain"] for f in dataclasses.fields(algo.Flags) if f.metadata["domain"]}
     assert declared == {name: d for name, d in DOMAINS.items() if name in FIELDS[algo.ALGO]}
 
 
@@ -254,8 +254,8 @@ def test_every_flag_has_a_bad_input_case_or_takes_any_value(algo):
     """Each flag of each file is covered below: an out-of-domain value or a combination case, the malformed
     case (every flag), or it is free text."""
     covered = {flag_name for flag_name, _, _ in CASES.values()} | ANY_VALUE
-    booleans = {f.name for f in dataclasses.fields(algo.Args) if f.type is bool}
-    assert {f.name for f in dataclasses.fields(algo.Args)} - covered - booleans == set()
+    booleans = {f.name for f in dataclasses.fields(algo.Flags) if f.type is bool}
+    assert {f.name for f in dataclasses.fields(algo.Flags)} - covered - booleans == set()
 
 
 def resolve(flags, tmp_path):

@@ -36,7 +36,7 @@ DEFAULTS = CLI + "test_defaults_are_the_papers"
 FIT = PROP + "test_fit_minimises_the_mean_log_loss_plus_l2_on_w_with_a_free_intercept"
 IN_UPDATE = PROP + "test_update_fits_on_actions_over_the_action_scale_and_logs_the_fits_statistics"
 
-MIN_TARGET = "critic_target(batch.next_obs, next_action).min(1).values"
+MIN_TARGET = "q_next = torch.min(q1, q2)"
 DONE_TARGET = "gamma * (1 - batch.dones) * q_next"
 STORE = "buffer.add(obs, action, reward, terminated, next_obs)"
 CRITIC_LOSS = "critic_loss = ((q - y[:, None]) ** 2).mean(2).sum(1)"
@@ -46,10 +46,10 @@ RATIO = "ratio = torch.exp(logit.min(-1, keepdim=True).values - logit)"
 MUTATIONS = {  # name: (file, original text, broken text, the tests that must catch it, each one test case)
     # Step 2: the target
     "td3-target-without-min": (
-        "td3.py", MIN_TARGET, "critic_target(batch.next_obs, next_action)[:, 0]",
+        "td3.py", MIN_TARGET, "q_next = q1",
         [ALG + "test_td3_target_is_the_min_of_twin_critics_at_the_smoothed_action"]),
     "ddpgpp-target-without-min": (
-        "ddpgpp.py", MIN_TARGET, "critic_target(batch.next_obs, next_action)[:, 0]",
+        "ddpgpp.py", MIN_TARGET, "q_next = q1",
         [DDPGPP_TARGET]),
     "ddpgpp-target-noise": (
         "ddpgpp.py", "policy_noise: float = flag(0.0,", "policy_noise: float = flag(0.2,",
