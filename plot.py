@@ -55,13 +55,19 @@ PAPER_RETURN = {
 PAPER_SUCCESS = {("AdroitHandDoor", "td3"): 0, ("AdroitHandDoor", "ddpgpp"): 34}
 # CleanRL's published TD3 at 1M steps (training return): beside the training return of the rows of that budget only
 CLEANRL_BUDGET = 1000000
-CLEANRL = "its published TD3 (3 seeds, training return, mean ± std; lr 3e-4, batch 256, 25k random steps)"
+CLEANRL = "its published TD3 and DDPG (3 seeds, training return, mean ± std; lr 3e-4, batch 256, 25k random steps)"
 CLEANRL_TRAIN = {("Hopper", "td3"): "3135 ± 360", ("HalfCheetah", "td3"): "9583 ± 126",
-                 ("Walker2d", "td3"): "4058 ± 659"}
+                 ("Walker2d", "td3"): "4058 ± 659", ("Humanoid", "td3"): "5035 ± 22",
+                 ("HalfCheetah", "ddpg"): "10374 ± 157", ("Hopper", "ddpg"): "1577 ± 819",
+                 ("Walker2d", "ddpg"): "1240 ± 390", ("Humanoid", "ddpg"): "1700 ± 694"}
 # Pages that take in other experiments' runs: experiment -> the budget, envs and methods of its page, and
-# the envs whose runs come from another experiment (env -> that experiment); its own runs all count
-COVERS = {"mujoco1m": {"budget": 1000000, "envs": ("HalfCheetah-v4", "Walker2d-v4", "Hopper-v4"),
-                       "methods": ("td3", "ddpgpp", "ddpgpp propensity"), "from": {"Hopper-v4": "hopper"}}}
+# the envs some of whose methods' runs come from another experiment (env -> that experiment and those methods);
+# its own runs all count
+COVERS = {"mujoco1m": {"budget": 1000000, "envs": ("HalfCheetah-v4", "Walker2d-v4", "Hopper-v4", "Humanoid-v4"),
+                       "methods": ("ddpg", "td3", "ddpgpp", "ddpgpp propensity"),
+                       "from": {"Hopper-v4": ("hopper", ("td3", "ddpgpp", "ddpgpp propensity"))}}}
+# The methods' names in the README's table
+NAMES = {"ddpg": "DDPG", "td3": "TD3", "ddpgpp": "DDPG++", "ddpgpp propensity": "DDPG++ `--propensity`"}
 # The bootstrap: percentile intervals (BCa can fail or degenerate with 3 seeds), a fixed seed per interval
 BOOTSTRAP = {"n_resamples": 9999, "confidence_level": 0.95, "method": "percentile"}
 BOOTSTRAP_SEED = 0
@@ -147,16 +153,20 @@ def runs_of(exp, runs):
     """The runs of experiment `exp`'s page: its own, and for a page of COVERS the other experiments' runs
     it takes in (those of its budget and methods on the envs it names)."""
     cover = COVERS.get(exp, {"from": {}})
-    return [r for r in runs if r["exp"] == exp or (cover["from"].get(r["env"]) == r["exp"] and r["total"] ==
-                                                   cover["budget"] and r["label"] in cover["methods"])]
+    other = {(env, label): name for env, (name, labels) in cover["from"].items() for label in labels}
+    return [r for r in runs if r["exp"] == exp or (other.get((r["env"], r["label"])) == r["exp"]
+                                                   and r["total"] == cover["budget"])]
 
 
 def not_begun(exp, runs):
     """Notes on the (env, method) pairs of a page of COVERS that have no runs yet."""
     cover = COVERS.get(exp)
     have = {(r["env"], r["label"]) for r in runs}
-    return [f"missing: {env} {label}: no runs yet ({cover['from'].get(env, exp)}__{env}__{label.replace(' ', '__')}"
-            "__s*)" for env in cover["envs"] for label in cover["methods"] if (env, label) not in have] if cover else []
+    if not cover:
+        return []
+    other = {(env, label): name for env, (name, labels) in cover["from"].items() for label in labels}
+    return [f"missing: {env} {label}: no runs yet ({other.get((env, label), exp)}__{env}__{label.replace(' ', '__')}"
+            "__s*)" for env in cover["envs"] for label in cover["methods"] if (env, label) not in have]
 
 
 def at_budget(run, budget):
@@ -366,25 +376,24 @@ def table(title, text, envs, labels, cells, paper=None, footnote=None, source="p
 
 
 def readme_table(exp, runs):
-    """The table a COVERS page gives the README: a row per env and method, and one of CleanRL's TD3 where it is
-    published, with its final eval and training return (summary's cells in integers) and the paper's Table 1 number
-    (10M steps, Hopper 3M: its order, not its size, compares)."""
+    """The table a COVERS page gives the README: a row per env, a column per method, each cell the final deterministic
+    eval's mean over the finished seeds in integers and, with scipy, its 95 % bootstrap interval (from 2 seeds); the
+    highest mean of the row in bold; '–' where a method has no finished run."""
     cover = COVERS[exp]
     cells, _ = grid(runs, {env: cover["budget"] for env in cover["envs"]})
     rows = []
     for env in cover["envs"]:
-        for label in cover["methods"]:
-            here = [r for r in cells.get((env, label), []) if r["finished"]]
-            rows.append(f"| {env} | {label} | {summary([final(r, 'eval_return') for r in here], decimals=0)} | "
-                        f"{summary(map(late_train_return, here), decimals=0)} | "
-                        f"{PAPER_RETURN.get((base(env), label), '–')} |")
-        if (base(env), "td3") in CLEANRL_TRAIN:
-            rows.append(f"| {env} | CleanRL's TD3 | – | {CLEANRL_TRAIN[base(env), 'td3']} | – |")
+        scores = {label: np.array([v for v in (final(r, "eval_return") for r in cells.get((env, label), [])
+                                               if r["finished"]) if not math.isnan(v)]) for label in cover["methods"]}
+        best = max((v.mean() for v in scores.values() if len(v)), default=None)
+        texts = [("–" if not len(v) else (f"**{v.mean():.0f}**" if v.mean() == best else f"{v.mean():.0f}")
+                  + (bracket(interval([v], mean), 0) if have_scipy() else "")) for v in scores.values()]
+        rows.append(f"| {base(env)} | " + " | ".join(texts) + " |")
     return section(f"Summary, {cover['budget']} steps (the README's table)",
-                   "Each env's methods: final deterministic eval and training return over the last 10 % of steps, "
-                   f"mean ± population std (n = finished seeds): each seed; CleanRL: {CLEANRL}; the paper's Table 1 "
-                   "(10 seeds, 10M steps, Hopper 3M).",
-                   ["env", "method", "final deterministic eval", "training return, last 10 %", "paper (Table 1)"], rows)
+                   "Final deterministic evaluation return per task (rows) and method (columns): the mean over the "
+                   "finished seeds and its 95 % bootstrap interval [lo, hi]; the best mean of each task in bold. "
+                   "Seeds, spreads and each seed's value: the tables below.",
+                   ["task", *(NAMES.get(label, label) for label in cover["methods"])], rows)
 
 
 def section(title, text, columns, rows):
@@ -557,8 +566,8 @@ def report(exp, runs, runs_dir):
         lines[-2] += (" One table set per budget, largest first; a run of a larger budget that has reached a "
                       "table's budget counts there with its values at that step (†).")
     if exp in COVERS:
-        lines[-2] += "".join(f" With {other}'s runs of {env} at {COVERS[exp]['budget']} steps "
-                             f"({', '.join(COVERS[exp]['methods'])})." for env, other in COVERS[exp]["from"].items())
+        lines[-2] += "".join(f" With {other}'s runs of {env} at {COVERS[exp]['budget']} steps ({', '.join(labels)})."
+                             for env, (other, labels) in COVERS[exp]["from"].items())
     # how the page ranks the methods, or the one line on what it left out without scipy
     ranked = have_scipy()
     lines += [("Ranking: score cells (returns, success rate) give after the std the 95 % bootstrap interval of the "
@@ -618,7 +627,8 @@ def panels_of(runs, sets):
 
 
 def plot(exp, runs, path):
-    """One panel of eval return per env; success rate and propensity panels where there are data."""
+    """A row of panels per env: its eval return (one per budget), and its success rate and propensity panels where
+    there are data."""
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -627,13 +637,17 @@ def plot(exp, runs, path):
         print(f"plot.py: matplotlib is not installed, so no {path} (pip install matplotlib)", file=sys.stderr)
         return False
     sets = table_sets(runs)
-    panels = panels_of(runs, sets)
-    cols = min(3, len(panels))
-    rows = math.ceil(len(panels) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.6 * rows), squeeze=False)
+    rows = defaultdict(list)  # one row of panels per env
+    for panel in panels_of(runs, sets):
+        rows[panel[0].split(",")[0]].append(panel)
+    cols = max(map(len, rows.values()))
+    fig, axes = plt.subplots(len(rows), cols, figsize=(5 * cols, 3.6 * len(rows)), squeeze=False)
     labels = sorted({r["label"] for r in runs}, key=label_key)
     colors = {label: f"C{i}" for i, label in enumerate(labels)}
-    for ax, (env, title, column, scale, here) in zip(axes.flat, panels):
+    placed = [(ax, panel) for axes_row, panels in zip(axes, rows.values()) for ax, panel in zip(axes_row, panels)]
+    for ax in axes.flat:
+        ax.set_visible(any(ax is used for used, _ in placed))
+    for ax, (env, title, column, scale, here) in placed:
         for label in labels:
             steps, mean, std = curve([r for r in here if r["label"] == label], column)
             if len(steps):
@@ -646,8 +660,6 @@ def plot(exp, runs, path):
         ax.set_xlabel("environment steps")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    for ax in axes.flat[len(panels):]:
-        ax.set_visible(False)
     fig.suptitle(f"{exp}: mean ± std over seeds" + ("; longer runs cut at a panel's budget" if len(sets) > 1 else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=110)

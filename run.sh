@@ -35,9 +35,9 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 #:   mujoco1m    at 1M, 3 seeds: HalfCheetah and Walker2d x ddpgpp --propensity, td3, ddpgpp; Humanoid x those and
 #:               ddpg; ddpg on HalfCheetah, Walker2d, Hopper; td3 on HalfCheetah at CleanRL's settings (diagnostic)
 #:   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
-#: Other commands: test (python -m pytest -n 2 -q [pytest args]); publish (each finished run as the repository
-#: keeps it: RESULTS_DIR/runs/<run>/ its config.json, paths relative, and metrics.csv; RESULTS_DIR/policies/<run>.pt
-#: what --eval-only needs, small enough to commit, tools/publish.py); gpu-check (the CUDA path in about 8 minutes,
+#: Other commands: test (python -m pytest -n 2 --dist loadfile -q [pytest args]); publish (each finished run as the
+#: repository keeps it: RESULTS_DIR/runs/<run>/ its config.json, paths relative, and metrics.csv;
+#: RESULTS_DIR/policies/<run>.pt what --eval-only needs, small enough to commit, tools/publish.py); gpu-check (the CUDA path in about 8 minutes,
 #: tests/gpu_check.py; without CUDA its CPU half); bench (seed-steps per second of each file at K = 1 2 4 8 16
 #: seeds in one process, tools/bench.py: --env --rounds --steps --learning-starts --ks --batches --cleanrl DIR
 #: --against DIR, the files of another checkout timed in the same rounds).
@@ -119,6 +119,8 @@ parse_options() {
       --seeds|--steps|--env|--env-version|--jobs|--seeds-per-process|--output-dir|--partition|--time|--mem|--account\
       |--cpus-per-task)
         (($# >= 2)) || die "$1 needs a value"
+        [[ ! $1 =~ ^--(seeds|steps|jobs|seeds-per-process|cpus-per-task)$ || $2 =~ ^[1-9][0-9]*$ ]] ||
+          die "$1 takes a positive integer, got $2"
         case $1 in
           --seeds) SEEDS=$2 ;; --steps) STEPS=$2 ;; --env) ENV_ID=$2 ;; --env-version) ENV_VERSION=$2 ;;
           --jobs) JOBS=$2 JOBS_SET=1 ;; --seeds-per-process) PACK=$2 ;; --output-dir) OUT=$2 ;;
@@ -135,11 +137,6 @@ parse_options() {
     shift
   done
   [[ -n $EXPERIMENT ]] || { usage >&2; exit 1; }
-  local n
-  for n in "$SEEDS" "$STEPS" "$JOBS" "$PACK" "$CPUS"; do
-    [[ -z $n || $n =~ ^[1-9][0-9]*$ ]] ||
-      die "--seeds, --steps, --jobs, --seeds-per-process and --cpus-per-task take positive integers, got $n"
-  done
   [[ $ENV_VERSION == 4 || $ENV_VERSION == 5 ]] || die "--env-version must be 4 or 5, got $ENV_VERSION"
   grep -q "^$EXPERIMENT " <<<"$GRIDS" || die "unknown experiment $EXPERIMENT (see --help)"
   [[ $OUT == /* ]] || OUT=$PWD/$OUT
@@ -194,9 +191,10 @@ build_grid() {
 # (its peak memory), DISKS (the disk its checkpoints keep) and DEVICES, and for a run here FITS (processes at
 # once), NOTES and REFUSAL. Skipped (PLANNED empty) with -- --no-check-resources. Any failure is one line.
 # ---------------------------------------------------------------------------------------------
-MEMS=() DISKS=() DEVICES=() NOTES=() FITS=$JOBS PLANNED="" REFUSAL=""
+MEMS=() DISKS=() DEVICES=() NOTES=() FITS="" PLANNED="" REFUSAL=""
 plan() {
   local i line lines=() out=() words=()
+  FITS=$JOBS  # (unplanned: the --jobs asked for)
   [[ " ${EXTRA[*]} " == *" --no-check-resources "* ]] && return 0
   [[ -x $PY ]] || die "cannot plan the grid: no Python at $PY: set PYTHON to one with the kit's packages"
   for i in "${!TEMPLATES[@]}"; do
@@ -439,7 +437,7 @@ submit_slurm() {
 # Dispatch
 # ---------------------------------------------------------------------------------------------
 case ${1:-} in
-  test) shift; cd "$KIT"; exec "$PY" -m pytest -n 2 -q "$@" ;;
+  test) shift; cd "$KIT"; exec "$PY" -m pytest -n 2 --dist loadfile -q "$@" ;;
   bench) shift; cd "$KIT"; exec "$PY" tools/bench.py "$@" ;;
   gpu-check) shift; cd "$KIT"; exec "$PY" tests/gpu_check.py "$@" ;;
   publish) shift; (($# >= 2)) || die "publish takes RUN_DIR ... RESULTS_DIR"; exec "$PY" "$KIT/tools/publish.py" "$@" ;;

@@ -3,9 +3,11 @@ whose outputs the tests control, tiny gymnasium envs whose observations encode t
 processes under time limits that one setting scales. Tensors of the algorithm carry a leading seed axis:
 (seeds, batch, ...)."""
 import csv
+import functools
 import os
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -14,7 +16,9 @@ import pytest
 import torch
 import torch.nn as nn
 
-# The one setting of every time limit of the tests: each is its seconds on an idle 2-core machine times this
+# Every time limit of the tests is its seconds on the reference machine (an idle 2-core machine of the faster kind
+# seen: a 3-seed td3.py Hopper process updates at 82 steps/s there) times SLOWNESS, this machine's time on a fixed
+# workload over the reference machine's (at least 1), times KIT_TIMEOUT_SCALE (default 1; e.g. 3 beside a sweep)
 TIMEOUT_SCALE = float(os.environ.get("KIT_TIMEOUT_SCALE", "1"))
 # A cheap Pendulum-v1 configuration; callers add the budget flags
 FAST = ["--env", "Pendulum-v1", "--hidden-size", "32", "--batch-size", "32", "--threads", "1"]
@@ -212,9 +216,42 @@ def register_tiny_success_env():
 # Child processes: every time limit is seconds(its idle-machine value); a child that runs past it is
 # killed with its whole process group, so that nothing it started outlives the test
 # ---------------------------------------------------------------------------------------------
+def workload():
+    """Seconds of a small fixed piece of the kit's kind of work on one torch thread: Adam steps of a 256-256 MLP at
+    batch 100 and a Python loop (the best of 3, so that a moment's hiccup does not count)."""
+    threads, generator = torch.get_num_threads(), torch.Generator().manual_seed(0)
+    torch.set_num_threads(1)
+    try:
+        times = []
+        for _ in range(3):
+            net = nn.Sequential(nn.Linear(20, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1))
+            opt, x = torch.optim.Adam(net.parameters()), torch.randn(100, 20, generator=generator)
+            start = time.perf_counter()
+            for _ in range(20):
+                opt.zero_grad()
+                net(x).square().mean().backward()
+                opt.step()
+            sum(i * i for i in range(50_000))
+            times.append(time.perf_counter() - start)
+        return min(times)
+    finally:
+        torch.set_num_threads(threads)
+
+
+# workload()'s seconds on the reference machine: 0.025 s on an idle 2-core Intel Xeon (family 6 model 207), where the
+# td3.py Hopper process above updates at 110 steps/s, scaled by 110 / 82
+REFERENCE = 0.034
+
+
+@functools.cache
+def slowness():
+    """This machine's time on the workload over the reference machine's, at least 1 (measured once per process)."""
+    return max(1.0, workload() / REFERENCE)
+
+
 def seconds(idle):
-    """A time limit of `idle` seconds on an idle 2-core machine, scaled by KIT_TIMEOUT_SCALE."""
-    return idle * TIMEOUT_SCALE
+    """A limit of `idle` seconds on the reference machine, scaled by this machine's slowness and KIT_TIMEOUT_SCALE."""
+    return idle * slowness() * TIMEOUT_SCALE
 
 
 def kill_group(proc):
@@ -236,8 +273,9 @@ def run_child(cmd, timeout, input=None, **kwargs):
     except subprocess.TimeoutExpired:
         kill_group(proc)
         out, err = proc.communicate()
-        pytest.fail(f"{' '.join(map(str, cmd[:4]))} ... ran past its {seconds(timeout):.0f} s limit (KIT_TIMEOUT_SCALE="
-                    f"{TIMEOUT_SCALE:g}) and was killed\n--- stdout:\n{out[-3000:]}\n--- stderr:\n{err[-3000:]}")
+        pytest.fail(f"{' '.join(map(str, cmd[:4]))} ... ran past its {seconds(timeout):.0f} s limit ({timeout} s x "
+                    f"slowness {slowness():.2f} x KIT_TIMEOUT_SCALE={TIMEOUT_SCALE:g}) and was killed\n--- stdout:\n"
+                    f"{out[-3000:]}\n--- stderr:\n{err[-3000:]}")
     finally:
         kill_group(proc)
         if proc.poll() is None:

@@ -51,6 +51,12 @@ def fresh_process_state():
         signal.signal(s, handler)
 
 
+def pytest_report_header():
+    from algo_helpers import REFERENCE, TIMEOUT_SCALE, slowness, workload
+    return (f"kit time limits: x {slowness():.2f} (this machine's workload {workload():.3f} s against the reference "
+            f"machine's {REFERENCE} s) x KIT_TIMEOUT_SCALE={TIMEOUT_SCALE:g}")
+
+
 def pytest_collection_modifyitems(items):
     """KIT_TEST_ORDER=reverse: the tests in reverse order (any other value but empty is refused)."""
     order = os.environ.get("KIT_TEST_ORDER", "")

@@ -166,6 +166,22 @@ def tiny(tmp_path):
             "--output-dir", str(tmp_path / "out")]
 
 
+def assert_ran_with(module, argv):
+    """main(argv) runs to its last step, and its config.json records every flag of argv with the value given last (a
+    bare flag True, --no-X as X False): a flag taken but ignored or changed on the way fails here."""
+    given = {}
+    for i, word in enumerate(argv):
+        if word.startswith("--no-"):
+            given[word[5:].replace("-", "_")] = False
+        elif word.startswith("--"):
+            given[word[2:].replace("-", "_")] = argv[i + 1] if i + 1 < len(argv) and argv[i + 1][:2] != "--" else True
+    result = module.main(argv)
+    recorded = json.loads((Path(result["run_dir"]) / "config.json").read_text())["args"]
+    assert result["step"] == int(given["total_timesteps"])
+    for name, value in given.items():
+        assert recorded[name] == (value if isinstance(value, bool) else type(recorded[name])(value)), name
+
+
 def outside(domain, kind, base):
     """Values just outside an interval like "[0, 1)" (ends: numbers, inf, or flags of the base run): below
     the low end or at it if excluded, above the high end or at it if excluded, and for floats nan and inf."""
@@ -295,7 +311,7 @@ def test_a_malformed_flag_gives_one_line_with_a_short_usage(name, flag, request,
 
 def test_unknown_flags_and_free_text_flags(algo, tmp_path):
     assert_refused_before_anything(algo, tiny(tmp_path) + ["--no-such-flag", "1"], tmp_path, "--no-such-flag", "usage:")
-    assert algo.main(tiny(tmp_path) + ["--exp-name", "any text, even {braces}", "--wandb-project", "x y"])["step"] == 2
+    assert_ran_with(algo, tiny(tmp_path) + ["--exp-name", "any text, even {braces}", "--wandb-project", "x y"])
 
 
 @pytest.mark.parametrize("flags, words", [(["--learning-rate", "abc"], ["--learning-rate", "usage:"]),
@@ -362,12 +378,13 @@ def test_a_value_past_a_meaningful_end_is_refused(name, case, request, tmp_path)
 @pytest.mark.parametrize("name, case", [pytest.param(name, case, id=f"{name}-{case}") for name in ALGOS
                                         for case in ACCEPTED_ENDS])
 def test_the_values_at_the_meaningful_ends_are_accepted(name, case, request, tmp_path):
-    """The tiny base with every value of the case (those of flags the file lacks left out) runs to its end."""
+    """The tiny base with every value of the case (those of flags the file lacks left out) runs to its end with
+    those values."""
     module, flags, kept = request.getfixturevalue(name), ACCEPTED_ENDS[case], []
     for i, flag in enumerate(flags):  # each flag with its value, if any, where the file has the flag
         if flag.startswith("--") and flag[2:].replace("-", "_") in FIELDS[name]:
             kept += [flag] + ([flags[i + 1]] if i + 1 < len(flags) and not flags[i + 1].startswith("--") else [])
-    assert module.main(tiny(tmp_path) + kept)["step"] == 2
+    assert_ran_with(module, tiny(tmp_path) + kept)
 
 
 def test_cuda_without_cuda_is_refused(algo, tmp_path, monkeypatch):

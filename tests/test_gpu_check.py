@@ -82,9 +82,9 @@ def test_a_failed_job_says_why_and_a_worker_past_its_deadline_is_killed(tmp_path
            "run": ["--hidden-size", "8"], "k": 1}
     jobs = [{**job, "file": "td3", "flags": ["--tau", "2"]}, {**job, "file": "td3", "flags": []},
             {**job, "file": "ddpg", "flags": []}]
-    start = time.time()
-    results = gpu_check.run_workers(report, "speed-cpu", jobs, start + seconds(25))
-    assert time.time() - start < seconds(35)
+    deadline = time.time() + seconds(15)  # (the refusal takes a few seconds, the 10^6-step run far longer)
+    results = gpu_check.run_workers(report, "speed-cpu", jobs, deadline)
+    assert time.time() < deadline + seconds(10)  # the worker killed at the deadline
     assert len(results) == 1 and not results[0]["ok"]
     lines = [line.split("] ", 1)[1] for line in report.lines]
     assert lines == ["speed-cpu: td3.py --tau 2 eager K=1: FAILED: SystemExit: td3.py: error: --tau must be in (0, 1], "

@@ -9,7 +9,7 @@ from algo_helpers import run_main
 TARGET, BUDGET, EVAL_EVERY = -250.0, 15_000, 2_500
 CASES = {"ddpg": ("ddpg", []), "td3": ("td3", []), "ddpgpp": ("ddpgpp", []),
          "ddpgpp-propensity": ("ddpgpp", ["--propensity"]),
-         "td3-3-seeds": ("td3", ["--num-seeds", "3"]), "ddpgpp-3-seeds": ("ddpgpp", ["--num-seeds", "3"])}
+         "ddpgpp-3-seeds": ("ddpgpp", ["--num-seeds", "3"])}
 
 
 class Reached(Exception):

@@ -7,19 +7,20 @@ import importlib.util
 import json
 import math
 import re
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from algo_helpers import run_child
+
 ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = ("step,time,sps,train_return,train_length,train_episodes,eval_return,eval_std,eval_success,critic_loss,"
            "actor_loss,q_mean,propensity_accuracy,beta_mean,beta_tilde_mean,ess").split(",")
 
-# The header of the README's table of the three tasks at 1M, the first table of a COVERS page
-README_TABLE = "| env | method | final deterministic eval | training return, last 10 % | paper (Table 1) |"
+# The header of the README's table of the four tasks at 1M, the first table of a COVERS page
+README_TABLE = "| task | DDPG | TD3 | DDPG++ | DDPG++ `--propensity` |"
 
 
 def write_run(runs, name, algo, seed, rows, exp="quick", env="Hopper-v4", total=1000):
@@ -69,7 +70,7 @@ def plot(*args, block=(), cwd=None):
     code = ("import sys, runpy; " + "".join(f"sys.modules[{name!r}] = None; " for name in block)
             + f"sys.argv = ['plot.py'] + {list(map(str, args))!r}; "
             + f"runpy.run_path({str(ROOT / 'plot.py')!r}, run_name='__main__')")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=cwd)
+    result = run_child([sys.executable, "-c", code], 60, cwd=cwd)
     assert result.returncode == 0, result.stderr
     return result
 
@@ -248,26 +249,30 @@ def two_budgets(tmp_path):
     return runs
 
 
-def test_the_readme_table_gives_each_method_of_each_env_in_integers(tmp_path):
-    """A COVERS page's table for the README: a row per env and method in the page's order, final eval and training
-    return of the finished seeds as integers (mean ± population std (n): each seed), '–' where a method has none,
-    the paper's Table 1 number, and CleanRL's published TD3 under each env that has one."""
+def test_the_readme_table_gives_a_row_per_task_and_a_column_per_method(tmp_path):
+    """A COVERS page's table for the README: a row per env (named without its version), a column per method (the
+    README's names), each cell the mean final eval of the finished seeds in integers, with scipy its 95 % bootstrap
+    interval (within the seeds' range), the best mean of each row in bold, '–' where a method has no finished seed."""
     runs_dir = tmp_path / "runs"
-    for seed, (score, train) in enumerate([(100, 10), (200, 20), (600, 30)], 1):
-        write_run(runs_dir, f"quick__Hopper-v4__td3__s{seed}", "td3", seed, rows(score, [(train, 1), (train, 1)]))
+    for env, label, scores in (("Hopper-v4", "td3", [100, 200, 600]), ("Hopper-v4", "ddpgpp", [400, 500]),
+                               ("Walker2d-v4", "td3", [700, 900])):
+        for seed, score in enumerate(scores, 1):
+            write_run(runs_dir, f"quick__{env}__{label}__s{seed}", label, seed, rows(score, [(0, 1), (0, 1)]), env=env)
     write_run(runs_dir, "quick__Hopper-v4__td3__s4", "td3", 4, rows(9999, [(0, 1), (0, 1)], last=500))  # unfinished
     plot_module = load_plot()
     plot_module.COVERS = {"quick": {"budget": 1000, "envs": ("Hopper-v4", "Walker2d-v4"), "methods": ("td3", "ddpgpp"),
                                     "from": {}}}
     runs, _ = plot_module.load_runs(runs_dir)
-    assert plot_module.readme_table("quick", runs)[4:] == [
-        README_TABLE, "|---|---|---|---|---|",
-        "| Hopper-v4 | td3 | 300 ± 216 (n=3): 100, 200, 600 | 20 ± 8 (n=3): 10, 20, 30 | 2752 |",
-        "| Hopper-v4 | ddpgpp | – | – | 2832 |",
-        "| Hopper-v4 | CleanRL's TD3 | – | 3135 ± 360 | – |",
-        "| Walker2d-v4 | td3 | – | – | 4753 |",
-        "| Walker2d-v4 | ddpgpp | – | – | 5701 |",
-        "| Walker2d-v4 | CleanRL's TD3 | – | 4058 ± 659 | – |", ""]
+    table = plot_module.readme_table("quick", runs)[4:]
+    assert table[:2] == ["| task | TD3 | DDPG++ |", "|---|---|---|"] and table[-1] == ""
+    cells = {row.split(" | ")[0][2:]: row[2:-2].split(" | ")[1:] for row in table[2:-1]}
+    assert list(cells) == ["Hopper", "Walker2d"] and cells["Walker2d"][1] == "–"
+    scipy = plot_module.have_scipy()
+    for cell, mean, seeds in ((cells["Hopper"][0], "300", [100, 200, 600]), (cells["Hopper"][1], "**450**", [400, 500]),
+                              (cells["Walker2d"][0], "**800**", [700, 900])):
+        found = re.fullmatch(r"(\S+)(?: \[(\d+), (\d+)\])?", cell)
+        assert found and found[1] == mean and (found[2] is not None) == scipy, cell
+        assert not scipy or min(seeds) <= int(found[2]) <= int(mean.strip("*")) <= int(found[3]) <= max(seeds), cell
     assert "## Summary, 1000 steps (the README's table)" in plot_module.report("quick", runs, runs_dir)[0]
 
 
@@ -279,10 +284,10 @@ def markdown_table(text, header):
 
 
 def test_the_readmes_table_is_the_one_its_page_opens_with():
-    """The README's table of the three tasks at 1M is, row for row, the first table of results/mujoco1m.md, which
+    """The README's table of the four tasks at 1M is, row for row, the first table of results/mujoco1m.md, which
     plot.py writes from the committed runs: no number in it is typed by hand."""
     readme, page = ((ROOT / name).read_text() for name in ("README.md", "results/mujoco1m.md"))
-    assert len(markdown_table(page, README_TABLE)) == 2 + 3 * 4  # three envs: three methods and CleanRL's TD3 each
+    assert len(markdown_table(page, README_TABLE)) == 2 + 4  # a row per task
     assert markdown_table(readme, README_TABLE) == markdown_table(page, README_TABLE)
 
 
@@ -315,7 +320,7 @@ def test_cleanrls_td3_stands_beside_the_training_return_of_its_budget_only(two_b
     assert cheetah.split(" | ")[3] == "9583 ± 126" and walker.split(" | ")[3] == "4058 ± 659", (cheetah, walker)
     assert "CleanRL" not in header("## Training return, last 10 % of steps, 1000 steps")
     assert "CleanRL" not in header("## Final evaluation return, 2000 steps")
-    assert "CleanRL: its published TD3 (3 seeds" in "\n".join(lines) and "at 2000 steps." in "\n".join(lines)
+    assert "CleanRL: its published TD3 and DDPG (3 seeds" in "\n".join(lines) and "at 2000 steps." in "\n".join(lines)
 
 
 def test_tables_per_budget(two_budgets, tmp_path):
@@ -569,14 +574,14 @@ def test_page_takes_in_another_experiments_runs(tmp_path):
     md = (tmp_path / "results" / "mujoco1m.md").read_text()
     header = next(line for line in md.split("## Final evaluation return")[1].splitlines() if line.startswith("| env"))
     assert header == "| env | steps | td3 | paper (td3) | ddpgpp | paper (ddpgpp) | ddpgpp propensity |"
-    readme_row = "| Hopper-v4 | ddpgpp propensity | 3000 ± 0 (n=1): 3000 | 2000 ± 0 (n=1): 2000 | – |"
-    assert readme_row in md  # the README's table
+    assert "| Hopper | – | **3000** | **3000** | **3000** |" in md  # the README's table (no scipy: no intervals)
     assert "4 runs in" in md and "With hopper's runs of Hopper-v4 at 1000000 steps" in md
     assert "| Hopper-v4 | 1000000 | 3000.0 ± 0.0 (n=1): 3000 | 2752 |" in md and "policy-noise" not in md
     for note in ["unfinished: mujoco1m__HalfCheetah-v4__td3__s1 at step 5000 of 1000000"] + [
             f"missing: {env} {label}: no runs yet (mujoco1m__{env}__{label.replace(' ', '__')}__s*)"
-            for env in ("HalfCheetah-v4", "Walker2d-v4") for label in ("td3", "ddpgpp", "ddpgpp propensity")
-            if (env, label) != ("HalfCheetah-v4", "td3")]:
+            for env in ("HalfCheetah-v4", "Walker2d-v4", "Hopper-v4", "Humanoid-v4")
+            for label in ("ddpg", "td3", "ddpgpp", "ddpgpp propensity")
+            if (env, label) != ("HalfCheetah-v4", "td3") and (env == "Hopper-v4") <= (label == "ddpg")]:
         assert f"- {note}" in md and note in stdout
-    assert sum(line.startswith("- ") for line in md.splitlines()) == 6
+    assert sum(line.startswith("- ") for line in md.splitlines()) == 1 + 4 * 4 - 1 - 3
     assert "mujoco1m: 4 runs" in stdout and "hopper: 5 runs" in stdout

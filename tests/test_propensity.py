@@ -60,10 +60,13 @@ def test_weights_rank_the_buffer_actions_like_the_true_density_ratio(ddpgpp, shi
 
 
 def test_mean_beta_estimates_the_unit_mean_of_the_density_ratio(ddpgpp, shifted):
-    """The mean raw beta over the buffer's actions estimates E_buffer[p_actor / p_buffer] = 1."""
-    buffer, policy, _ = shifted
-    _, _, beta_mean = fit(ddpgpp, buffer, policy)
+    """The mean raw beta over the buffer's actions estimates E_buffer[p_actor / p_buffer] = 1, from weights that
+    do vary (a classifier left unfitted, w = 0, gives every action the same beta, of mean 1 too)."""
+    buffer, policy, m = shifted
+    beta, _, beta_mean = fit(ddpgpp, buffer, policy)
     assert abs(float(beta_mean) - 1) <= 0.15
+    true = torch.exp(buffer @ m)  # the density ratio up to a constant; min-max normalised, its std here is 0.096
+    assert float(beta.std()) >= 0.5 * float(((true - true.min()) / (true.max() - true.min())).std())
 
 
 def test_fit_minimises_the_mean_log_loss_plus_l2_on_w_with_a_free_intercept(ddpgpp, shifted):

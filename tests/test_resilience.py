@@ -168,9 +168,9 @@ def test_a_signal_leaves_a_checkpoint_and_a_valid_csv(ddpgpp, tmp_path, sig):
     metrics = tmp_path / "r" / "metrics.csv"
     try:  # whatever happens here, the 100,000-step child does not outlive the test
         deadline = time.time() + seconds(60)
-        while time.time() < deadline and (not metrics.exists() or len(metrics.read_text().splitlines()) < 4):
-            time.sleep(0.1)  # until a few rows past learning-starts exist
-        assert proc.poll() is None, "the run ended before it was signalled"
+        while not metrics.exists() or len(metrics.read_text().splitlines()) < 4:  # a few rows past learning-starts
+            assert proc.poll() is None and time.time() < deadline, "the run wrote no rows past learning-starts"
+            time.sleep(0.1)
         proc.send_signal(sig)
         out, _ = proc.communicate(timeout=seconds(60))
     finally:
@@ -451,7 +451,8 @@ def test_a_run_folder_has_one_writer_at_a_time(td3, tmp_path):
     first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.time() + seconds(60)
-        while not (folder / "model.pt").exists() and time.time() < deadline:
+        while not (folder / "model.pt").exists():
+            assert first.poll() is None and time.time() < deadline, "the first run wrote no checkpoint"
             time.sleep(0.2)
         config = (folder / "config.json").read_bytes()
         for again in (cmd, [*cmd[:-4], "--resume", str(folder / "model.pt")]):

@@ -5,7 +5,6 @@ import errno
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -301,24 +300,26 @@ def test_a_real_full_disk_is_said_in_one_line_and_nothing_is_lost(ddpg, tmp_path
         subprocess.run(["umount", str(disk)])
 
 
-@pytest.mark.skipif(sys.platform != "linux", reason="reads the child's open files in /proc")
+@pytest.mark.skipif(sys.platform != "linux", reason="reads the kernel's table of locks in /proc")
 def test_runs_started_together_check_one_after_the_other(tmp_path):
     """While the lock is held (as by a run sizing itself and writing its buffer), another run that reaches it waits
-    before it makes anything; once released, it starts."""
+    before it makes anything; once released, it starts. (The lock of a temporary folder of the test's own, so that
+    no other test's run takes it.)"""
     import fcntl
-    path = os.path.join(tempfile.gettempdir(), "ddpg-kit.lock")
+    path = tmp_path / "ddpg-kit.lock"
     lock = os.open(path, os.O_RDONLY | os.O_CREAT, 0o666)
     fcntl.flock(lock, fcntl.LOCK_EX)
     child = subprocess.Popen([sys.executable, str(KIT_DIR / "ddpg.py"), *FAST, "--total-timesteps", "400",
                               "--output-dir", str(tmp_path), "--run-name", "r"], start_new_session=True,
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                             env={**os.environ, "TMPDIR": str(tmp_path)}, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT)
     try:
         deadline = time.time() + seconds(120)
-        while not any(os.path.realpath(fd) == os.path.realpath(path) for fd in Path(f"/proc/{child.pid}/fd").glob("*")):
-            assert child.poll() is None and time.time() < deadline, "the child never opened the lock"
+        while not any(line.split()[1:3] == ["->", "FLOCK"] and line.split()[5] == str(child.pid)
+                      for line in Path("/proc/locks").read_text().splitlines()):
+            assert child.poll() is None and time.time() < deadline, "the child never waited at the lock"
             time.sleep(0.1)
-        time.sleep(1)
-        assert child.poll() is None and not (tmp_path / "r").exists()  # waiting at the lock, nothing made
+        assert not (tmp_path / "r").exists()  # waiting at the lock, nothing made
         os.close(lock)
         assert child.wait(timeout=seconds(120)) == 0, child.stdout.read()
         assert (tmp_path / "r" / "model.pt").exists()

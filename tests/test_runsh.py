@@ -15,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -31,10 +32,19 @@ HEADER = ("step,time,sps,train_return,train_length,train_episodes,eval_return,ev
 
 
 def run_sh(*args, script=RUN_SH, check=True, env=None):
-    result = run_child(["bash", str(script), *map(str, args)], 60,
-                       env={**os.environ, "PYTHON": sys.executable, **(env or {})})
+    """run.sh with args, from an empty working folder of its own: its default ./runs holds nobody's runs."""
+    with tempfile.TemporaryDirectory() as cwd:
+        result = run_child(["bash", str(script), *map(str, args)], 60, cwd=cwd,
+                           env={**os.environ, "PYTHON": sys.executable, **(env or {})})
     if check:
         assert result.returncode == 0, result.stderr
+    return result
+
+
+def assert_refused(*args, says, **kwargs):
+    """run.sh with args exits with status 1, its one line on stderr 'run.sh: error: ' + says."""
+    result = run_sh(*args, check=False, **kwargs)
+    assert result.returncode == 1 and result.stderr.splitlines() == [f"run.sh: error: {says}"], result.stderr
     return result
 
 
@@ -44,14 +54,20 @@ RESOURCES = re.compile(r"run\.sh: error: (the grid's checkpoints need .* more di
                        r"its peak)")
 
 
-def nproc():
-    """The CPUs as run.sh counts them (nproc)."""
-    return int(run_child(["nproc"], 10).stdout)
+def cpus(folder, n):
+    """An environment in which run.sh counts n CPUs: a `nproc` that prints n first on PATH."""
+    (folder / "bin").mkdir(exist_ok=True)
+    (folder / "bin" / "nproc").write_text(f"#!/bin/sh\necho {n}\n")
+    (folder / "bin" / "nproc").chmod(0o755)
+    return {"PATH": f"{folder / 'bin'}:{os.environ['PATH']}"}
 
 
-def processes(*args):
-    """The processes of a --dry-run: one dict of flags (plus 'python' and 'file') per command line."""
-    result = run_sh(args[0], "--dry-run", *args[1:], check=False)
+def processes(*args, env=None, planned=False):
+    """The processes of a --dry-run: one dict of flags (plus 'python' and 'file') per command line. Unless planned,
+    with -- --no-check-resources (left out of the dicts), which skips the sizing of the grid (a Python process that
+    imports torch and makes each env: seconds a dry run): for the tests of what a grid is, not of whether it fits."""
+    extra = [] if planned else ["--no-check-resources"] if "--" in args else ["--", "--no-check-resources"]
+    result = run_sh(args[0], "--dry-run", *args[1:], *extra, check=False, env=env)
     assert result.returncode == 0 or RESOURCES.match(result.stderr.splitlines()[-1]), result.stderr
     out = result.stdout
     found = []
@@ -68,15 +84,16 @@ def processes(*args):
             else:
                 flags[key] = words[i + 1]
                 i += 2
-        found.append(flags)
+        found.append({key: value for key, value in flags.items() if planned or key != "no-check-resources"})
     return found
 
 
-def commands(*args):
+def commands(*args, env=None, planned=False):
     """The runs of a --dry-run, one dict of flags per seed: each process's --seed .. --seed + --num-seeds - 1,
     its --run-name with {seed} filled in."""
     return [{**p, "seed": str(seed), "run-name": p["run-name"].replace("{seed}", str(seed))}
-            for p in processes(*args) for seed in range(int(p["seed"]), int(p["seed"]) + int(p["num-seeds"]))]
+            for p in processes(*args, env=env, planned=planned)
+            for seed in range(int(p["seed"]), int(p["seed"]) + int(p["num-seeds"]))]
 
 
 # Grids whose planning (each process sized by the files, which make its env) cannot run here: ADROIT's env needs
@@ -100,9 +117,10 @@ def write_run(folder, steps, total, eval_last=True, checkpoint=False):
     ("adroit", 1, 2), ("ablation", 2, 5 * 2), ("quick", None, (2 * 3 + 1) * 3), ("mid", None, (2 * 3 + 3) * 3),
     ("hopper", None, (3 + 4) * 3), ("mujoco1m", None, (2 * 3 + 4 + 3 + 1) * 3), ("smoke", None, 2)])
 def test_grid_sizes(experiment, seeds, count, tmp_path):
+    """Each grid's runs, every one named apart, every seed there; the grid planned (sized) as a run would."""
     args = [experiment, "--output-dir", tmp_path, *(["--seeds", seeds] if seeds else []),
             *UNPLANNED.get(experiment, [])]
-    runs = commands(*args)
+    runs = commands(*args, planned=True)
     assert len(runs) == count
     assert len({r["run-name"] for r in runs}) == count
     seeds = seeds or {"quick": 3, "mid": 3, "hopper": 3, "mujoco1m": 3, "smoke": 2}.get(experiment, 10)
@@ -177,7 +195,6 @@ def test_env_version_and_env(tmp_path):
     assert {r["env"] for r in commands("ablation", "--seeds", 1, "--env", "Walker2d")} == {"Walker2d-v4"}
     assert {r["env"] for r in commands("adroit", "--seeds", 1, "--env-version", 5, *UNPLANNED["adroit"])} == {
         "AdroitHandDoor-v1"}
-    assert run_sh("table1", "--env-version", 3, "--dry-run", check=False).returncode == 1
 
 
 @pytest.mark.parametrize("steps, starts", [(5000, {"Hopper-v4": "500", "HalfCheetah-v4": "500"}),
@@ -209,11 +226,11 @@ def test_run_names_and_flags():
                                                    "propensity__Humanoid-v4__ddpgpp__propensity__s1"]
 
 
-def test_jobs_threads_and_extra_flags():
-    """--jobs N: each process gets --threads nproc / N (at least 1), nproc read as run.sh reads it."""
-    cpus = nproc()
-    assert {r["threads"] for r in commands("smoke", "--jobs", 2)} == {str(max(1, cpus // 2))}
-    assert {r["threads"] for r in commands("smoke", "--jobs", 1000)} == {"1"}
+def test_jobs_threads_and_extra_flags(tmp_path):
+    """--jobs N: each process gets --threads nproc / N (at least 1), on a machine run.sh counts 12 CPUs on."""
+    twelve = cpus(tmp_path, 12)
+    for jobs, threads in ((1, "12"), (2, "6"), (5, "2"), (12, "1"), (1000, "1")):
+        assert {r["threads"] for r in commands("smoke", "--jobs", jobs, env=twelve)} == {threads}, jobs
     runs = commands("smoke", "--", "--device", "cuda", "--save-buffer", "--no-check-resources")  # (no CUDA to plan on)
     assert all(r["device"] == "cuda" and r["save-buffer"] is True for r in runs)
 
@@ -230,7 +247,6 @@ def test_seeds_pack_into_processes_of_k(tmp_path):
         for groups in by_method.values():
             assert [n for _, n in groups] == sizes
             assert [s for first, n in groups for s in range(first, first + n)] == list(range(1, 11))
-    assert run_sh("quick", "--seeds-per-process", 0, "--dry-run", check=False).returncode == 1
 
 
 def test_skip_resume_and_move_aside(tmp_path):
@@ -376,10 +392,24 @@ def test_help_test_bench_and_errors(fake_kit, tmp_path):
         f"got --against '{tmp_path}', a folder without the kit's ddpg.py, td3.py and ddpgpp.py"), bench.stderr
     run_sh("test", "-k", "x", script=fake_kit / "run.sh", env={"OUT_ARGS": str(tmp_path / "args"),
                                                                 "PYTHON": str(fake_kit / ".venv" / "bin" / "python")})
-    assert (tmp_path / "args" / "test").read_text().split() == ["-m", "pytest", "-n", "2", "-q", "-k", "x"]
-    assert run_sh("nosuch", "--dry-run", check=False).returncode == 1
-    assert run_sh("quick", "--seeds", 0, "--dry-run", check=False).returncode == 1
-    assert run_sh("quick", "--bogus", check=False).returncode == 1
+    assert (tmp_path / "args" / "test").read_text().split() == ["-m", "pytest", "-n", "2", "--dist", "loadfile", "-q",
+                                                                 "-k", "x"]
+
+
+@pytest.mark.parametrize("args, says", [
+    *[(["quick", flag, value, "--dry-run"], f"{flag} takes a positive integer, got {value}")
+      for flag in ("--seeds", "--steps", "--jobs", "--seeds-per-process", "--cpus-per-task")
+      for value in ("0", "-1", "1.5", "x", "")],
+    *[(["quick", flag], f"{flag} needs a value") for flag in ("--seeds", "--env", "--output-dir", "--mem")],
+    (["table1", "--env-version", "3", "--dry-run"], "--env-version must be 4 or 5, got 3"),
+    (["nosuch", "--dry-run"], "unknown experiment nosuch (see --help)"),
+    (["quick", "--bogus"], "unknown option --bogus (see --help)"),
+    (["quick", "smoke"], "one experiment at a time (got quick and smoke)"),
+    (["smoke", "--slurm", "--dry-run", "--mem", "lots"],
+     "--mem takes a number of MB, or one with K, M, G or T (SLURM's form), got lots"),
+    (["publish", "somewhere"], "publish takes RUN_DIR ... RESULTS_DIR")])
+def test_bad_options_are_refused_in_one_line_naming_them(args, says):
+    assert_refused(*args, says=says)
 
 
 def test_bash_syntax():
@@ -451,18 +481,17 @@ def test_dry_run_prints_each_processes_memory_and_disk(tmp_path):
     (60, "a process of this grid needs 0.07 GB of memory at its peak, over 90 % of the 0.06 GB free: use fewer "
          "--seeds-per-process, or -- --buffer-size N")])
 def test_a_grid_runs_no_more_processes_at_once_than_fit(tmp_path, mb, says):
-    """Two processes of the smoke grid's size (2 seeds each) at --jobs 2 under a SLURM allocation of `mb` MB: the dry
-    run says what the run would, gives each process the --threads of the number at once, and exits as the run would
-    (1 where no process fits)."""
+    """Two processes of the smoke grid's size (2 seeds each) at --jobs 2 on 4 CPUs, under a SLURM allocation of `mb`
+    MB: the dry run says what the run would, gives each process the --threads of the number at once (4 alone, 2 each
+    for two), and exits as the run would (1 where no process fits)."""
     result = run_sh("smoke", "--seeds", 4, "--seeds-per-process", 2, "--jobs", 2, "--dry-run", "--output-dir", tmp_path,
-                    env={"SLURM_MEM_PER_NODE": str(mb)}, check=False)
+                    env={"SLURM_MEM_PER_NODE": str(mb), **cpus(tmp_path, 4)}, check=False)
     notes = [line for line in (result.stdout + result.stderr).splitlines() if line.startswith("run.sh: ")]
     assert notes == ([] if says is None else [("run.sh: error: " if mb == 60 else "run.sh: ") + says]), notes
     assert result.returncode == (1 if mb == 60 else 0)
     threads = [shlex.split(line) for line in result.stdout.splitlines() if "ddpgpp.py" in line]
     assert len(threads) == 2  # printed all the same
-    at_once = {100: 1, 200: 2, 60: 2}[mb]
-    assert {words[words.index("--threads") + 1] for words in threads} == {str(max(1, nproc() // at_once))}
+    assert {words[words.index("--threads") + 1] for words in threads} == {{100: "4", 200: "2", 60: "2"}[mb]}  # 4 CPUs
 
 
 def test_slurm_mem_is_the_largest_tasks_need_and_a_lower_mem_is_refused(tmp_path):
@@ -470,10 +499,8 @@ def test_slurm_mem_is_the_largest_tasks_need_and_a_lower_mem_is_refused(tmp_path
     script = run_sh("smoke", "--slurm", "--dry-run", "--output-dir", tmp_path).stdout
     assert f"#SBATCH --mem={need}M" in script.splitlines()
     assert "#SBATCH --mem=2G" in run_sh("smoke", "--slurm", "--dry-run", "--mem", "2G").stdout.splitlines()
-    refused = run_sh("smoke", "--slurm", "--dry-run", "--mem", "1G", check=False)
-    assert refused.returncode == 1 and refused.stderr.strip() == (
-        f"run.sh: error: --mem 1G is below the {need} MB the largest task needs (its peak memory, plus 20 % and 1 GiB)")
-    assert run_sh("smoke", "--slurm", "--dry-run", "--mem", "lots", check=False).returncode == 1
+    assert_refused("smoke", "--slurm", "--dry-run", "--mem", "1G",
+                   says=f"--mem 1G is below the {need} MB the largest task needs (its peak memory, plus 20 % and 1 GiB)")
 
 
 @pytest.mark.skipif(os.geteuid() != 0 or sys.platform != "linux", reason="mounting a tmpfs needs root on Linux")
@@ -528,9 +555,7 @@ def test_publish_keeps_the_records_with_relative_paths_and_what_eval_only_needs(
     (out / "r" / "config.json").write_text(json.dumps({**record, "args": {**record["args"], "checkpoint": "/x.pt"}}))
     for folder, reason in ((out / "r", f"{out / 'r'}/config.json names /x.pt, outside its run's folder and the kit"),
                            (tmp_path, f"{tmp_path} is not a run folder with config.json, metrics.csv and model.pt")):
-        refused = run_sh("publish", folder, results, check=False)
-        assert refused.returncode == 1 and refused.stderr == f"run.sh: error: {reason}\n"
-    assert run_sh("publish", out / "r", check=False).returncode == 1
+        assert_refused("publish", folder, results, says=reason)
 
 
 # A grid that no disk holds: smoke's seeds with 10^13-row buffers (720 TB of checkpoints), sized and never run
