@@ -7,7 +7,8 @@ every time limit of the tests (algo_helpers.seconds), for a slow or busy machine
 Every test starts from the state it has when it runs alone (fresh_process_state): the global random generators
 seeded, torch's process-wide settings that main() changes put back, and os.environ, the working folder and the
 signal handlers as they were before it. KIT_TEST_ORDER=reverse runs the collected tests in reverse order, to show
-a test that depends on another having run before it (CI runs the fast suite in plain order without xdist too)."""
+a test that depends on another having run before it (CI runs each file's tests in file order in one worker process:
+--dist loadfile)."""
 import importlib.util
 import os
 import random
