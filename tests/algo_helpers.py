@@ -17,7 +17,7 @@ import torch
 import torch.nn as nn
 
 # Every time limit of the tests is its seconds on the reference machine (an idle 2-core machine of the faster kind
-# seen: a 3-seed td3.py Hopper process updates at 82 steps/s there) times SLOWNESS, this machine's time on a fixed
+# seen: a 3-seed td3.py Hopper process updates at 82 steps/s there) times slowness(), this machine's time on a fixed
 # workload over the reference machine's (at least 1), times KIT_TIMEOUT_SCALE (default 1; e.g. 3 beside a sweep)
 TIMEOUT_SCALE = float(os.environ.get("KIT_TIMEOUT_SCALE", "1"))
 # A cheap Pendulum-v1 configuration; callers add the budget flags
@@ -244,9 +244,14 @@ REFERENCE = 0.034
 
 
 @functools.cache
+def measured():
+    """workload() here, measured once per process."""
+    return workload()
+
+
 def slowness():
-    """This machine's time on the workload over the reference machine's, at least 1 (measured once per process)."""
-    return max(1.0, workload() / REFERENCE)
+    """This machine's time on the workload over the reference machine's, at least 1."""
+    return max(1.0, measured() / REFERENCE)
 
 
 def seconds(idle):

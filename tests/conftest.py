@@ -53,8 +53,8 @@ def fresh_process_state():
 
 
 def pytest_report_header():
-    from algo_helpers import REFERENCE, TIMEOUT_SCALE, slowness, workload
-    return (f"kit time limits: x {slowness():.2f} (this machine's workload {workload():.3f} s against the reference "
+    from algo_helpers import REFERENCE, TIMEOUT_SCALE, measured, slowness
+    return (f"kit time limits: x {slowness():.2f} (this machine's workload {measured():.3f} s against the reference "
             f"machine's {REFERENCE} s) x KIT_TIMEOUT_SCALE={TIMEOUT_SCALE:g}")
 
 
