@@ -13,7 +13,6 @@ Every network has a leading seed axis: --num-seeds K trains K independent seeds 
 batched matmul per layer for all of them; no gradient, Adam state or statistic mixes between seeds.
 """
 import copy
-import importlib.util
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -105,7 +104,7 @@ class Critic(nn.Module):
         super().__init__()
         self.weights, self.biases = stacked_layers([obs_dim + act_dim, hidden, hidden, 1], rngs, n)
 
-    def forward(self, obs, action, first=None):  # one seed: torch.stack([q(torch.cat([obs, action], -1)) for q in qs])
+    def forward(self, obs, action, first=None):  # one seed: [q(torch.cat([obs, action], -1)) for q in (q1, q2)]
         """Q_1..Q_N(x, u) of each seed; first=k evaluates only Q_1..Q_k. The seeds' N critics run as one stack of
         S * N MLPs, critic i of seed s at s * N + i."""
         seeds, n = obs.shape[0], first or self.weights[0].shape[1]
@@ -218,7 +217,7 @@ def update(agent, batch, update_actor, args, rngs):
     y = td_target(batch, actor_target, critic_target, args.gamma)
     # Step 3: the critic regresses y, (1/|B|) sum (y - Q(x, u))^2
     q = critic(batch.obs, batch.actions)
-    critic_loss = ((q - y[:, None]) ** 2).mean(2).sum(1)
+    critic_loss = ((q - y[:, None]) ** 2).mean(2).sum(1)  # q (S, N, B): the mean over B, the sum over the N
     critic_opt.zero_grad(set_to_none=True)
     critic_loss.sum().backward()  # (no operation across seeds, a global gradient-norm clip say, may enter here)
     critic_opt.step()
@@ -293,7 +292,7 @@ def main(argv=None):
     if args.eval_only:
         return evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim)
     checkpoints = Checkpoints(args, seeds, obs_dim, act_dim)  # the run's, and --resume's (loaded, checked)
-    # The replay buffer D, of at most --total-timesteps rows (its ring cannot wrap sooner), once the run is sized
+    # Initialise D = {}: the replay buffer, of at most --total-timesteps rows (the ring cannot wrap sooner)
     with allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):  # (refused here if it would not fit)
         buffer = ReplayBuffer(len(seeds), min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device,
                               hold=args.check_resources)
@@ -364,6 +363,7 @@ import contextlib
 import dataclasses
 import hashlib
 import importlib.metadata
+import importlib.util
 import io
 import itertools
 import json
@@ -1098,7 +1098,7 @@ def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
     with contextlib.ExitStack() as held:  # (closed here if the run is refused, else as main has made D)
         lock = held.enter_context(open(os.open(Path(tempfile.gettempdir()) / "ddpg-kit.lock",
                                                os.O_RDONLY | os.O_CREAT, 0o666)))
-        held.push(lambda kind, error, _: kind in (RuntimeError, MemoryError) and fail(f"cannot allocate D: {error}"))
+        held.push(lambda k, e, _: k in (RuntimeError, MemoryError) and fail(f"cannot allocate the replay buffer: {e}"))
         if args.check_resources and os.name == "posix":
             import fcntl
             fcntl.flock(lock, fcntl.LOCK_EX)  # released as the file closes

@@ -14,7 +14,6 @@ Every network has a leading seed axis: --num-seeds K trains K independent seeds 
 batched matmul per layer for all of them; no gradient, Adam state or statistic mixes between seeds.
 """
 import copy
-import importlib.util
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -109,7 +108,7 @@ class Critic(nn.Module):
         super().__init__()
         self.weights, self.biases = stacked_layers([obs_dim + act_dim, hidden, hidden, 1], rngs, n)
 
-    def forward(self, obs, action, first=None):  # one seed: torch.stack([q(torch.cat([obs, action], -1)) for q in qs])
+    def forward(self, obs, action, first=None):  # one seed: [q(torch.cat([obs, action], -1)) for q in (q1, q2)]
         """Q_1..Q_N(x, u) of each seed; first=k evaluates only Q_1..Q_k. The seeds' N critics run as one stack of
         S * N MLPs, critic i of seed s at s * N + i."""
         seeds, n = obs.shape[0], first or self.weights[0].shape[1]
@@ -210,7 +209,8 @@ def td_target(batch, actor_target, critic_target, gamma, policy_noise=0.0, noise
 
 def actor_loss(obs, action, critic):
     """Step 5: minus the batch mean of Q1(x, mu(x)), for each seed; TD3's actor ignores Q2."""
-    return -critic(obs, action, first=1)[:, 0].mean(-1)
+    q1 = critic(obs, action, first=1)[:, 0]  # Q1(x, mu(x)) alone: (S, B)
+    return -q1.mean(-1)
 
 
 @torch.no_grad()  # else each in-place step is recorded by autograd, and the graph grows without end
@@ -228,7 +228,7 @@ def update(agent, batch, update_actor, args, rngs):
     y = td_target(batch, actor_target, critic_target, args.gamma, args.policy_noise, args.noise_clip, rngs)
     # Step 3: both critics regress y, (1/|B|) sum (y - Q_i(x, u))^2 each
     q = critic(batch.obs, batch.actions)
-    critic_loss = ((q - y[:, None]) ** 2).mean(2).sum(1)
+    critic_loss = ((q - y[:, None]) ** 2).mean(2).sum(1)  # q (S, N, B): the mean over B, the sum over the N
     critic_opt.zero_grad(set_to_none=True)
     critic_loss.sum().backward()  # (no operation across seeds, a global gradient-norm clip say, may enter here)
     critic_opt.step()
@@ -303,7 +303,7 @@ def main(argv=None):
     if args.eval_only:
         return evaluate_checkpoint(args, agent, eval_envs, seeds, obs_dim, act_dim)
     checkpoints = Checkpoints(args, seeds, obs_dim, act_dim)  # the run's, and --resume's (loaded, checked)
-    # The replay buffer D, of at most --total-timesteps rows (its ring cannot wrap sooner), once the run is sized
+    # Initialise D = {}: the replay buffer, of at most --total-timesteps rows (the ring cannot wrap sooner)
     with allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):  # (refused here if it would not fit)
         buffer = ReplayBuffer(len(seeds), min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device,
                               hold=args.check_resources)
@@ -374,6 +374,7 @@ import contextlib
 import dataclasses
 import hashlib
 import importlib.metadata
+import importlib.util
 import io
 import itertools
 import json
@@ -1108,7 +1109,7 @@ def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
     with contextlib.ExitStack() as held:  # (closed here if the run is refused, else as main has made D)
         lock = held.enter_context(open(os.open(Path(tempfile.gettempdir()) / "ddpg-kit.lock",
                                                os.O_RDONLY | os.O_CREAT, 0o666)))
-        held.push(lambda kind, error, _: kind in (RuntimeError, MemoryError) and fail(f"cannot allocate D: {error}"))
+        held.push(lambda k, e, _: k in (RuntimeError, MemoryError) and fail(f"cannot allocate the replay buffer: {e}"))
         if args.check_resources and os.name == "posix":
             import fcntl
             fcntl.flock(lock, fcntl.LOCK_EX)  # released as the file closes

@@ -99,8 +99,7 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         [DELAY + "[ddpgpp]", DEFAULTS + "[ddpgpp]"]),
     # Step 5: the actor's objective
     "td3-actor-from-min-q": (
-        "td3.py", "return -critic(obs, action, first=1)[:, 0].mean(-1)",
-        "return -critic(obs, action).min(1).values.mean(-1)",
+        "td3.py", "q1 = critic(obs, action, first=1)[:, 0]", "q1 = critic(obs, action).min(1).values",
         [ALG + "test_td3_actor_gradient_comes_from_q1"]),
     "ddpgpp-actor-from-q1": (
         "ddpgpp.py", "q = critic(obs, action).min(1).values if min_q",
