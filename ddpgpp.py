@@ -1144,16 +1144,13 @@ def plan(argv):
             "free_memory": min(free.values(), default=-1)}
 
 
+@contextlib.contextmanager
 def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
-    """The sizing before main makes D: with --check-resources, a run whose peak (needs) is over MARGIN of the free
-    memory or disk is refused in one line; else a lock that main holds while it makes D, its pages written at once
-    (hold), so that runs started at one moment check one after the other. An error making D is one line too."""
+    """Around main's making of D: with --check-resources a peak (needs) over MARGIN of the free memory or disk is
+    refused in one line, and D's pages are written at once under a lock, so runs started together check in turn."""
     (memory, disk), folders = needs(args, agent, obs_dim, act_dim), run_dirs(args, seeds)
     rows, gb = min(args.buffer_size, args.total_timesteps), lambda n: f"{n / 1e9:.2f} GB"
-    with contextlib.ExitStack() as held:  # (closed here if the run is refused, else as main has made D)
-        lock = held.enter_context(open(os.open(Path(tempfile.gettempdir()) / "ddpg-kit.lock",
-                                               os.O_RDONLY | os.O_CREAT, 0o666)))
-        held.push(lambda k, e, _: k in (RuntimeError, MemoryError) and fail(f"cannot allocate the replay buffer: {e}"))
+    with open(os.open(Path(tempfile.gettempdir()) / "ddpg-kit.lock", os.O_RDONLY | os.O_CREAT, 0o666)) as lock:
         if args.check_resources and os.name == "posix":
             import fcntl
             fcntl.flock(lock, fcntl.LOCK_EX)  # released as the file closes
@@ -1170,7 +1167,10 @@ def allocate_buffer(args, agent, seeds, obs_dim, act_dim, device):
             fail(f"the run's checkpoints need {gb(disk)} more disk (model.pt, replay buffer chunks), over "
                  f"{MARGIN:.0%} of the {gb(shutil.disk_usage(there).free)} free under {there}: use --no-save-buffer, "
                  "a smaller --buffer-size or another --output-dir (or --no-check-resources)")
-        return held.pop_all()
+        try:
+            yield  # main makes D here
+        except (RuntimeError, MemoryError) as error:
+            fail(f"cannot allocate the replay buffer: {error}")
 
 
 # Signals: Ctrl-C and SIGTERM end the run at the end of a step, with a checkpoint.

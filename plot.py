@@ -149,24 +149,27 @@ def load_runs(runs_dir):
     return runs, problems
 
 
+def source(exp, env, label):
+    """The experiment whose runs of (env, method) experiment `exp`'s page shows: another one named in COVERS, else
+    `exp` itself."""
+    name, labels = COVERS.get(exp, {"from": {}})["from"].get(env, (exp, ()))
+    return name if label in labels else exp
+
+
 def runs_of(exp, runs):
     """The runs of experiment `exp`'s page: its own, and for a page of COVERS the other experiments' runs
     it takes in (those of its budget and methods on the envs it names)."""
-    cover = COVERS.get(exp, {"from": {}})
-    other = {(env, label): name for env, (name, labels) in cover["from"].items() for label in labels}
-    return [r for r in runs if r["exp"] == exp or (other.get((r["env"], r["label"])) == r["exp"]
-                                                   and r["total"] == cover["budget"])]
+    return [r for r in runs if r["exp"] == exp or (source(exp, r["env"], r["label"]) == r["exp"]
+                                                   and r["total"] == COVERS[exp]["budget"])]
 
 
 def not_begun(exp, runs):
     """Notes on the (env, method) pairs of a page of COVERS that have no runs yet."""
-    cover = COVERS.get(exp)
-    have = {(r["env"], r["label"]) for r in runs}
-    if not cover:
+    if exp not in COVERS:
         return []
-    other = {(env, label): name for env, (name, labels) in cover["from"].items() for label in labels}
-    return [f"missing: {env} {label}: no runs yet ({other.get((env, label), exp)}__{env}__{label.replace(' ', '__')}"
-            "__s*)" for env in cover["envs"] for label in cover["methods"] if (env, label) not in have]
+    have = {(r["env"], r["label"]) for r in runs}
+    return [f"missing: {env} {label}: no runs yet ({source(exp, env, label)}__{env}__{label.replace(' ', '__')}__s*)"
+            for env in COVERS[exp]["envs"] for label in COVERS[exp]["methods"] if (env, label) not in have]
 
 
 def at_budget(run, budget):

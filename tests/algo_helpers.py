@@ -218,22 +218,24 @@ def register_tiny_success_env():
 # ---------------------------------------------------------------------------------------------
 def workload():
     """Seconds of a small fixed piece of the kit's kind of work on one torch thread: Adam steps of a 256-256 MLP at
-    batch 100 and a Python loop (the best of 3, so that a moment's hiccup does not count)."""
+    batch 100 and a Python loop (the best of 3, so that a moment's hiccup does not count). torch's global generator
+    is left as it was, so that a test draws the same numbers whether or not it is the one that first measures."""
     threads, generator = torch.get_num_threads(), torch.Generator().manual_seed(0)
     torch.set_num_threads(1)
     try:
-        times = []
-        for _ in range(3):
-            net = nn.Sequential(nn.Linear(20, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1))
-            opt, x = torch.optim.Adam(net.parameters()), torch.randn(100, 20, generator=generator)
-            start = time.perf_counter()
-            for _ in range(20):
-                opt.zero_grad()
-                net(x).square().mean().backward()
-                opt.step()
-            sum(i * i for i in range(50_000))
-            times.append(time.perf_counter() - start)
-        return min(times)
+        with torch.random.fork_rng(devices=[]):  # (nn.Linear initialises from the global generator)
+            times = []
+            for _ in range(3):
+                net = nn.Sequential(nn.Linear(20, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1))
+                opt, x = torch.optim.Adam(net.parameters()), torch.randn(100, 20, generator=generator)
+                start = time.perf_counter()
+                for _ in range(20):
+                    opt.zero_grad()
+                    net(x).square().mean().backward()
+                    opt.step()
+                sum(i * i for i in range(50_000))
+                times.append(time.perf_counter() - start)
+            return min(times)
     finally:
         torch.set_num_threads(threads)
 

@@ -123,7 +123,8 @@ def test_the_gpu_memory_is_checked_on_cuda(td3, tmp_path, monkeypatch):
     assert td3.free_memory(torch.device("cuda")) == {"GPU": 100 * 10**6}
     args, agent = agent_of(td3, ["--total-timesteps", 4_000_000, "--buffer-size", 4_000_000, "--output-dir", tmp_path])
     with pytest.raises(SystemExit) as refused:
-        td3.allocate_buffer(args, agent, [1], OBS, ACT, torch.device("cuda"))
+        with td3.allocate_buffer(args, agent, [1], OBS, ACT, torch.device("cuda")):
+            pass
     assert "0.21 GB of GPU memory" in refused.value.code and "GPU 0.10 GB" in refused.value.code, refused.value.code
 
 

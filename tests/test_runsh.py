@@ -45,7 +45,6 @@ def assert_refused(*args, says, **kwargs):
     """run.sh with args exits with status 1, its one line on stderr 'run.sh: error: ' + says."""
     result = run_sh(*args, check=False, **kwargs)
     assert result.returncode == 1 and result.stderr.splitlines() == [f"run.sh: error: {says}"], result.stderr
-    return result
 
 
 # The refusals of a grid too large for this machine's free disk or memory: the dry run prints the grid all the same
