@@ -37,10 +37,10 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 #:   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
 #: Other commands: test (python -m pytest -n 2 --dist loadfile -q [pytest args]); publish (each finished run as the
 #: repository keeps it: RESULTS_DIR/runs/<run>/ its config.json, paths relative, and metrics.csv;
-#: RESULTS_DIR/policies/<run>.pt what --eval-only needs, small enough to commit, tools/publish.py); gpu-check (the CUDA path in about 8 minutes,
-#: tests/gpu_check.py; without CUDA its CPU half); bench (seed-steps per second of each file at K = 1 2 4 8 16
-#: seeds in one process, tools/bench.py: --env --rounds --steps --learning-starts --ks --batches --cleanrl DIR
-#: --against DIR, the files of another checkout timed in the same rounds).
+#: RESULTS_DIR/policies/<run>.pt what --eval-only needs, small enough to commit, tools/publish.py); gpu-check (the CUDA
+#: path in about 8 minutes, tests/gpu_check.py; without CUDA its CPU half); bench (seed-steps per second of each file at
+#: K = 1 2 4 8 16 seeds in one process, tools/bench.py: --env --rounds --steps --learning-starts --ks --batches
+#: --cleanrl DIR --against DIR, the files of another checkout timed in the same rounds).
 #: Per-env settings (Appendix A): learning starts 10000 for HalfCheetah and Ant, else 1000; learning rate 1e-4
 #: for Humanoid; 3M steps for Hopper, 10M for the rest. Every run gets learning starts min(paper, steps/10),
 #: --eval-every min(5000, steps/10), --log-every min(1000, eval every), --checkpoint-every min(10000, steps/10).
@@ -50,6 +50,8 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 #:   --steps N          every run's budget (default: the experiment's or the paper's per env)
 #:   --env ENV          the experiment's methods on ENV instead of its envs (a name without -vN gets --env-version)
 #:   --env-version 4|5  MuJoCo env version (default 4)
+#:   --only REGEX       only the grid's cells whose run name, less its __s<seed>, matches REGEX (bash's =~): e.g.
+#:                      'Hopper-v4__ddpg$' (with --seeds-per-process 1 and --jobs 2, two seeds at once)
 #:   --jobs N           processes at once here (default 1), each with --threads nproc/N (>= 1); with --slurm, at
 #:                      most N array tasks at once (default: no limit)
 #:   --seeds-per-process K   K seeds of a grid cell in one process (--num-seeds K; default 5): seeds 1-5, 6-10, ...
@@ -110,14 +112,14 @@ paper_settings() {
 }
 
 # Options
-EXPERIMENT="" SEEDS="" STEPS="" ENV_ID="" ENV_VERSION=4 JOBS=1 JOBS_SET="" PACK=5 OUT=runs DRY_RUN="" SLURM=""
+EXPERIMENT="" SEEDS="" STEPS="" ENV_ID="" ENV_VERSION=4 JOBS=1 JOBS_SET="" PACK=5 OUT=runs DRY_RUN="" SLURM="" ONLY=""
 PARTITION="" TIME="" MEM="" ACCOUNT="" CPUS=1 EXTRA=()
 parse_options() {
   while (($#)); do
     case $1 in
       -h|--help) usage; exit 0 ;;
       --seeds|--steps|--env|--env-version|--jobs|--seeds-per-process|--output-dir|--partition|--time|--mem|--account\
-      |--cpus-per-task)
+      |--cpus-per-task|--only)
         (($# >= 2)) || die "$1 needs a value"
         [[ ! $1 =~ ^--(seeds|steps|jobs|seeds-per-process|cpus-per-task)$ || $2 =~ ^[1-9][0-9]*$ ]] ||
           die "$1 takes a positive integer, got $2"
@@ -125,7 +127,7 @@ parse_options() {
           --seeds) SEEDS=$2 ;; --steps) STEPS=$2 ;; --env) ENV_ID=$2 ;; --env-version) ENV_VERSION=$2 ;;
           --jobs) JOBS=$2 JOBS_SET=1 ;; --seeds-per-process) PACK=$2 ;; --output-dir) OUT=$2 ;;
           --partition) PARTITION=$2 ;; --time) TIME=$2 ;; --mem) MEM=$2 ;; --account) ACCOUNT=$2 ;;
-          --cpus-per-task) CPUS=$2 ;;
+          --cpus-per-task) CPUS=$2 ;; --only) ONLY=$2 ;;
         esac
         shift ;;
       --dry-run) DRY_RUN=1 ;;
@@ -139,6 +141,8 @@ parse_options() {
   [[ -n $EXPERIMENT ]] || { usage >&2; exit 1; }
   [[ $ENV_VERSION == 4 || $ENV_VERSION == 5 ]] || die "--env-version must be 4 or 5, got $ENV_VERSION"
   grep -q "^$EXPERIMENT " <<<"$GRIDS" || die "unknown experiment $EXPERIMENT (see --help)"
+  # shellcheck disable=SC2319  # ($? is the match's own status: 1 no match, 2 a regex it cannot compile)
+  [[ "" =~ $ONLY ]] || (($? == 1)) || die "--only takes a regular expression (bash's =~), got $ONLY"
   [[ $OUT == /* ]] || OUT=$PWD/$OUT
 }
 
@@ -171,6 +175,7 @@ build_grid() {
           IFS=, read -ra method_flags <<<"$flags"
           name=${EXPERIMENT}__${env}__${algo}${flags:+__${flags//--/}}'__s{seed}'
           name=${name//=/-} name=${name//,/__}
+          [[ ${name%__s\{seed\}} =~ $ONLY ]] || continue
           cmd=("$PY" "$KIT/$algo.py" --env "$env" --total-timesteps "$total"
             --learning-starts $((tenth < paper_learning_starts ? tenth : paper_learning_starts))
             --eval-every "$eval_every" --log-every $((eval_every < 1000 ? eval_every : 1000))
@@ -444,6 +449,7 @@ case ${1:-} in
 esac
 parse_options "$@"
 build_grid
+((${#TEMPLATES[@]})) || die "--only $ONLY matches no run of $EXPERIMENT"
 plan
 if [[ -n $SLURM && -n $DRY_RUN ]]; then slurm_script
 elif [[ -n $SLURM ]]; then submit_slurm

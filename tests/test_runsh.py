@@ -166,6 +166,15 @@ def test_mujoco1m_grid(tmp_path):
         ("HalfCheetah-v4", "td3.py", clean): {1, 2, 3}}
 
 
+@pytest.mark.parametrize("pattern", ["Hopper-v4__ddpg$", "__td3", "Humanoid|__ddpg$", "propensity", "^mujoco1m__"])
+def test_only_runs_the_cells_whose_name_matches(tmp_path, pattern):
+    """--only REGEX: the grid's runs whose name, less its __s<seed>, matches, with their flags as in the whole grid."""
+    grid = commands("mujoco1m", "--output-dir", tmp_path)
+    expected = [r for r in grid if re.search(pattern, r["run-name"].rsplit("__s", 1)[0])]
+    assert 0 < len(expected) < len(grid) or pattern.startswith("^")
+    assert commands("mujoco1m", "--only", pattern, "--output-dir", tmp_path) == expected
+
+
 def test_seeds_per_process_is_5_by_default(tmp_path):
     """Without --seeds-per-process each grid cell's seeds run 5 to a process: table1's 10 seeds as 1-5 and 6-10."""
     groups = {(p["run-name"], int(p["seed"]), int(p["num-seeds"]))
@@ -399,7 +408,9 @@ def test_help_test_bench_and_errors(fake_kit, tmp_path):
     *[(["quick", flag, value, "--dry-run"], f"{flag} takes a positive integer, got {value}")
       for flag in ("--seeds", "--steps", "--jobs", "--seeds-per-process", "--cpus-per-task")
       for value in ("0", "-1", "1.5", "x", "")],
-    *[(["quick", flag], f"{flag} needs a value") for flag in ("--seeds", "--env", "--output-dir", "--mem")],
+    *[(["quick", flag], f"{flag} needs a value") for flag in ("--seeds", "--env", "--output-dir", "--mem", "--only")],
+    (["quick", "--only", "ddpg(", "--dry-run"], "--only takes a regular expression (bash's =~), got ddpg("),
+    (["quick", "--only", "Walker2d", "--dry-run"], "--only Walker2d matches no run of quick"),
     (["table1", "--env-version", "3", "--dry-run"], "--env-version must be 4 or 5, got 3"),
     (["nosuch", "--dry-run"], "unknown experiment nosuch (see --help)"),
     (["quick", "--bogus"], "unknown option --bogus (see --help)"),
@@ -498,8 +509,8 @@ def test_slurm_mem_is_the_largest_tasks_need_and_a_lower_mem_is_refused(tmp_path
     script = run_sh("smoke", "--slurm", "--dry-run", "--output-dir", tmp_path).stdout
     assert f"#SBATCH --mem={need}M" in script.splitlines()
     assert "#SBATCH --mem=2G" in run_sh("smoke", "--slurm", "--dry-run", "--mem", "2G").stdout.splitlines()
-    assert_refused("smoke", "--slurm", "--dry-run", "--mem", "1G",
-                   says=f"--mem 1G is below the {need} MB the largest task needs (its peak memory, plus 20 % and 1 GiB)")
+    assert_refused("smoke", "--slurm", "--dry-run", "--mem", "1G", says=f"--mem 1G is below the {need} MB the "
+                   "largest task needs (its peak memory, plus 20 % and 1 GiB)")
 
 
 @pytest.mark.skipif(os.geteuid() != 0 or sys.platform != "linux", reason="mounting a tmpfs needs root on Linux")
