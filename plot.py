@@ -381,20 +381,25 @@ def table(title, text, envs, labels, cells, paper=None, footnote=None, source="p
 def readme_table(exp, runs):
     """The table a COVERS page gives the README: a row per env, a column per method, each cell the final deterministic
     eval's mean over the finished seeds in integers and, with scipy, its 95 % bootstrap interval (from 2 seeds); the
-    highest mean of the row in bold; '–' where a method has no finished run."""
+    highest mean of the row in bold; '–' where a method has no finished run; a cell of fewer seeds than the table's
+    most says how many."""
     cover = COVERS[exp]
     cells, _ = grid(runs, {env: cover["budget"] for env in cover["envs"]})
+    scores = {env: {label: np.array([v for v in (final(r, "eval_return") for r in cells.get((env, label), [])
+                                                 if r["finished"]) if not math.isnan(v)]) for label in cover["methods"]}
+              for env in cover["envs"]}
+    most = max(len(v) for row in scores.values() for v in row.values())
     rows = []
-    for env in cover["envs"]:
-        scores = {label: np.array([v for v in (final(r, "eval_return") for r in cells.get((env, label), [])
-                                               if r["finished"]) if not math.isnan(v)]) for label in cover["methods"]}
-        best = max((v.mean() for v in scores.values() if len(v)), default=None)
+    for env, row in scores.items():
+        best = max((v.mean() for v in row.values() if len(v)), default=None)
         texts = [("–" if not len(v) else (f"**{v.mean():.0f}**" if v.mean() == best else f"{v.mean():.0f}")
-                  + (bracket(interval([v], mean), 0) if have_scipy() else "")) for v in scores.values()]
+                  + (bracket(interval([v], mean), 0) if have_scipy() else "")
+                  + (f" ({len(v)} of {most} seeds)" if 0 < len(v) < most else "")) for v in row.values()]
         rows.append(f"| {base(env)} | " + " | ".join(texts) + " |")
     return section(f"Summary, {cover['budget']} steps (the README's table)",
                    "Final deterministic evaluation return per task (rows) and method (columns): the mean over the "
-                   "finished seeds and its 95 % bootstrap interval [lo, hi]; the best mean of each task in bold. "
+                   "finished seeds and its 95 % bootstrap interval [lo, hi]; the best mean of each task in bold; a cell "
+                   "of fewer seeds than the others says how many. "
                    "Seeds, spreads and each seed's value: the tables below.",
                    ["task", *(NAMES.get(label, label) for label in cover["methods"])], rows)
 

@@ -252,7 +252,8 @@ def two_budgets(tmp_path):
 def test_the_readme_table_gives_a_row_per_task_and_a_column_per_method(tmp_path):
     """A COVERS page's table for the README: a row per env (named without its version), a column per method (the
     README's names), each cell the mean final eval of the finished seeds in integers, with scipy its 95 % bootstrap
-    interval (within the seeds' range), the best mean of each row in bold, '–' where a method has no finished seed."""
+    interval (within the seeds' range), the best mean of each row in bold, '–' where a method has no finished seed,
+    and how many seeds where a cell has fewer than the table's most."""
     runs_dir = tmp_path / "runs"
     for env, label, scores in (("Hopper-v4", "td3", [100, 200, 600]), ("Hopper-v4", "ddpgpp", [400, 500]),
                                ("Walker2d-v4", "td3", [700, 900])):
@@ -270,8 +271,9 @@ def test_the_readme_table_gives_a_row_per_task_and_a_column_per_method(tmp_path)
     scipy = plot_module.have_scipy()
     for cell, mean, seeds in ((cells["Hopper"][0], "300", [100, 200, 600]), (cells["Hopper"][1], "**450**", [400, 500]),
                               (cells["Walker2d"][0], "**800**", [700, 900])):
-        found = re.fullmatch(r"(\S+)(?: \[(\d+), (\d+)\])?", cell)
+        found = re.fullmatch(r"(\S+)(?: \[(\d+), (\d+)\])?(?: \((\d) of 3 seeds\))?", cell)
         assert found and found[1] == mean and (found[2] is not None) == scipy, cell
+        assert found[4] == (None if len(seeds) == 3 else str(len(seeds))), cell
         assert not scipy or min(seeds) <= int(found[2]) <= int(mean.strip("*")) <= int(found[3]) <= max(seeds), cell
     assert "## Summary, 1000 steps (the README's table)" in plot_module.report("quick", runs, runs_dir)[0]
 
