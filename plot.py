@@ -398,8 +398,8 @@ def readme_table(exp, runs):
         rows.append(f"| {base(env)} | " + " | ".join(texts) + " |")
     return section(f"Summary, {cover['budget']} steps (the README's table)",
                    "Final deterministic evaluation return per task (rows) and method (columns): the mean over the "
-                   "finished seeds and its 95 % bootstrap interval [lo, hi]; the best mean of each task in bold; a cell "
-                   "of fewer seeds than the others says how many. "
+                   "finished seeds and its 95 % bootstrap interval [lo, hi]; the best mean of each task in bold; "
+                   "a cell of fewer seeds than the others says how many. "
                    "Seeds, spreads and each seed's value: the tables below.",
                    ["task", *(NAMES.get(label, label) for label in cover["methods"])], rows)
 
