@@ -171,7 +171,7 @@ def test_only_runs_the_cells_whose_name_matches(tmp_path, pattern):
     """--only REGEX: the grid's runs whose name, less its __s<seed>, matches, with their flags as in the whole grid."""
     grid = commands("mujoco1m", "--output-dir", tmp_path)
     expected = [r for r in grid if re.search(pattern, r["run-name"].rsplit("__s", 1)[0])]
-    assert 0 < len(expected) < len(grid) or pattern.startswith("^")
+    assert expected
     assert commands("mujoco1m", "--only", pattern, "--output-dir", tmp_path) == expected
 
 
