@@ -3,12 +3,13 @@
     python plot.py [--runs DIR] [--out results] [EXPERIMENT ...]
 
 Reads DIR/*/config.json and metrics.csv, groups the runs by experiment (--exp-name), env and method
-(from the run name <experiment>__<env>__<method...>__s<seed>, else the algorithm), and writes for
-each experiment results/<experiment>.md (final deterministic eval return and mean training return
-over the last 10 % of steps, mean +- population std over seeds and each seed's value, next to the
-paper's numbers; the training wall time; for the methods with propensity columns, the classifier's
-accuracy, mean raw beta, mean beta~ and ESS over the last 10 % of steps and the coefficient of
-variation of mean beta after the first 10 %, as the same summaries) and results/<experiment>.png
+(from the flags the run was made with, whatever its folder is named: the algorithm, then each flag that differs
+from its file's default or from run.sh's per-env setting, as run.sh names its method folders: "ddpgpp propensity",
+"ddpgpp learning-rate-1e-3"; see method), and writes for each experiment results/<experiment>.md (final
+deterministic eval return and mean training return over the last 10 % of steps, mean +- population std over seeds
+and each seed's value, next to the paper's numbers; the training wall time; for the methods with propensity
+columns, the classifier's accuracy, mean raw beta, mean beta~ and ESS over the last 10 % of steps and the
+coefficient of variation of mean beta after the first 10 %, as the same summaries) and results/<experiment>.png
 (eval-return curves, mean +- std over seeds; those four propensity quantities where there are
 propensity runs; success rate where the env reports one). Partial sweeps work: the tables hold the
 finished runs and say which runs are unfinished or missing.
@@ -31,12 +32,15 @@ stratified bootstrap; t quantiles) rather than rliable: rliable 1.2.0 installs b
 `import rliable.library` fails inside arch 7.2 against pandas 3, and works only with pandas < 3 pinned.
 """
 import argparse
+import ast
 import csv
 import json
 import math
 import re
 import sys
 from collections import defaultdict
+from decimal import Decimal
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -123,6 +127,98 @@ def reached(metrics, total):
     return len(steps) > 0 and steps[-1] == total and not math.isnan(evals[-1])
 
 
+# The flags that never make another method: the run's seeds, env, budget, paths, resume, logging, evaluation cadence,
+# checkpoints, device and speed
+NOT_METHOD = {"seed", "num_seeds", "env", "total_timesteps", "output_dir", "run_name", "exp_name", "resume",
+              "checkpoint", "eval_only", "stop_after_step", "log_every", "device", "threads", "check_resources",
+              "save_model", "checkpoint_every", "save_buffer", "capture_video", "tensorboard", "track", "wandb_project",
+              "compile", "cudagraphs", "torch_deterministic", "eval_every", "eval_episodes", "seed_given", "group"}
+
+
+def run_sh_settings(env, total):
+    """The flags that run.sh gives every run of `env` at budget `total` besides its method's (paper_settings: the
+    paper's Appendix A), as flag -> (the values that name no method, whether the file's default is one of them): the
+    burn-in, min(paper's learning starts, total / 10), that a run's budget sets (beside the file's default: a run made
+    by hand with the file's is the same method), and Humanoid's learning rate 1e-4 (in place of the file's: a
+    Humanoid run at another rate is a learning-rate arm, as mid's learning-rate-1e-3)."""
+    paper_starts = 10000 if env.startswith(("HalfCheetah-", "Ant-")) else 1000
+    settings = {"learning_starts": ((min(max(total // 10, 1), paper_starts),), True)}
+    if env.startswith("Humanoid-"):
+        settings["learning_rate"] = ((1e-4,), False)
+    return settings
+
+
+@lru_cache(maxsize=None)
+def defaults(algo):
+    """The flags of <algo>.py next to plot.py, in their order, with their defaults: read from its source text (the
+    `name: type = flag(DEFAULT, ...)` lines of its dataclasses), nothing imported; {} without such a file."""
+    try:
+        tree = ast.parse((Path(__file__).resolve().parent / f"{algo}.py").read_text())
+    except (OSError, SyntaxError, ValueError):
+        return {}
+    found = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef):
+            for item in node.body:
+                if (isinstance(item, ast.AnnAssign) and isinstance(item.target, ast.Name)
+                        and isinstance(item.value, ast.Call) and getattr(item.value.func, "id", None) == "flag"
+                        and item.value.args):
+                    try:
+                        found.setdefault(item.target.id, ast.literal_eval(item.value.args[0]))
+                    except ValueError:
+                        pass
+    return found
+
+
+def number(value):
+    """A flag's value as run.sh's run names write it: a float in the shorter of its plain and its exponent form (1e-3,
+    3e-4, 0.2, 0.1), an integer as it is."""
+    if not isinstance(value, float) or not math.isfinite(value):
+        return str(value)
+    d = Decimal(repr(value)).normalize()
+    sign, digits, exponent = d.as_tuple()
+    mantissa = str(digits[0]) + ("." + "".join(map(str, digits[1:])) if len(digits) > 1 else "")
+    scientific = f"{'-' if sign else ''}{mantissa}e{exponent + len(digits) - 1}"
+    return min(format(d, "f"), scientific, key=len)
+
+
+def given_at(argv, names):
+    """Flag name (of `names`, a file's flags) -> the index in argv of the last option that sets it (--name, --name=V,
+    --no-name, or an abbreviation argparse takes): the order of a label's flags."""
+    options = {"--" + name.replace("_", "-"): name for name in names}
+    options.update({"--no-" + name.replace("_", "-"): name for name in names})
+    at = {}
+    for i, word in enumerate(argv):
+        if not isinstance(word, str) or not word.startswith("--"):
+            continue
+        option = word.split("=", 1)[0]
+        matched = [options[option]] if option in options else {n for o, n in options.items() if o.startswith(option)}
+        if len(matched) == 1:
+            at[next(iter(matched))] = i
+    return at
+
+
+def method(algo, args, argv=()):
+    """A run's method (args and argv: its config's): the algorithm, then each flag but those of NOT_METHOD whose value
+    differs from the file's default (and from what run.sh gives every run of that env and budget: run_sh_settings),
+    as run.sh names its method folders (--propensity: propensity, --no-actor-min-q: no-actor-min-q, --learning-rate
+    1e-3: learning-rate-1e-3), in the order the command line gave them (as run.sh gives a method's flags), the others
+    after in the file's order. A flag the config lacks, or the file no longer has, names nothing."""
+    baseline = {name: (default,) for name, default in defaults(algo).items() if name not in NOT_METHOD}
+    if isinstance(args.get("env"), str) and isinstance(args.get("total_timesteps"), int):
+        for name, (values, and_default) in run_sh_settings(args["env"], args["total_timesteps"]).items():
+            if name in baseline:
+                baseline[name] = values + (baseline[name] if and_default else ())
+    same = lambda value, base: value == base and isinstance(value, bool) == isinstance(base, bool)
+    differ = [name for name, values in baseline.items()
+              if name in args and not any(same(args[name], value) for value in values)]
+    at, order = given_at(argv, defaults(algo)), list(baseline)
+    differ.sort(key=lambda name: (name not in at, at.get(name, 0), order.index(name)))
+    tags = [("" if args[name] else "no-") + name.replace("_", "-") if isinstance(args[name], bool)
+            else f"{name.replace('_', '-')}-{number(args[name])}" for name in differ]
+    return " ".join([algo] + tags)
+
+
 def load_runs(runs_dir):
     """One dict per run folder; the folders run.sh moved aside (.stale-*) are left out."""
     runs, problems = [], []
@@ -138,14 +234,17 @@ def load_runs(runs_dir):
             continue
         args = config.get("resumes", [config])[-1]["args"]  # a resumed run: its latest flags (and budget)
         exp = args.get("exp_name") or config["algo"]
-        parts = folder.name.split("__")
-        matches = len(parts) >= 4 and parts[0] == exp and parts[1] == args["env"] and parts[-1] == f"s{args['seed']}"
-        label = " ".join(parts[2:-1]) if matches else config["algo"]
+        argv = config.get("resumes", [config])[-1].get("argv") or []
+        label = method(config["algo"], args, argv)
         steps = metrics["step"]
         runs.append({"name": folder.name, "exp": exp, "env": args["env"], "label": label, "seed": args["seed"],
                      "total": args["total_timesteps"], "metrics": metrics, "cut": False,
                      "finished": reached(metrics, args["total_timesteps"]),
                      "step": int(steps[-1]) if len(steps) else 0})
+    # the same flags given in another order on the command line: the same method, the first run's label
+    first = {}
+    for r in runs:
+        r["label"] = first.setdefault((r["label"].split()[0], frozenset(r["label"].split()[1:])), r["label"])
     return runs, problems
 
 

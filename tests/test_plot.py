@@ -2,11 +2,15 @@
 seed's value), the notes on missing and unfinished runs, the tables per budget of an experiment
 with several budgets, the propensity diagnostics, the PNG; the ranking statistics (bootstrap
 intervals, P(X > Y), IQM, seeds needed) against small cases computed by hand, the page without
-scipy, the byte-identical regeneration, and a page that takes in another experiment's runs."""
+scipy, the byte-identical regeneration, a page that takes in another experiment's runs, and each run's
+method from the flags it was made with, whatever its folder is named."""
+import dataclasses
 import importlib.util
 import json
 import math
+import os
 import re
+import shlex
 import sys
 from pathlib import Path
 
@@ -14,6 +18,7 @@ import numpy as np
 import pytest
 
 from algo_helpers import run_child
+from conftest import load
 
 ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = ("step,time,sps,train_return,train_length,train_episodes,eval_return,eval_std,eval_success,critic_loss,"
@@ -23,11 +28,22 @@ COLUMNS = ("step,time,sps,train_return,train_length,train_episodes,eval_return,e
 README_TABLE = "| task | DDPG | TD3 | DDPG++ | DDPG++ `--propensity` |"
 
 
-def write_run(runs, name, algo, seed, rows, exp="quick", env="Hopper-v4", total=1000):
-    """A run folder as the files write it: config.json and metrics.csv (rows: dicts of columns)."""
+# The flags of the methods the tests' run names give (run.sh's flag tags): the args that make them
+TAGS = {"propensity": {"propensity": True}, "learning-rate-1e-3": {"learning_rate": 1e-3},
+        "policy-noise-0.2": {"policy_noise": 0.2}, "no-actor-min-q": {"actor_min_q": False}}
+
+
+def flags_of(label):
+    """The args of a method's label ("ddpgpp learning-rate-1e-3"): those of its flag tags."""
+    return {key: value for tag in label.split()[1:] for key, value in TAGS[tag].items()}
+
+
+def write_run(runs, name, algo, seed, rows, exp="quick", env="Hopper-v4", total=1000, flags=None):
+    """A run folder as the files write it: config.json (its args: the run's env, seed, budget and names, and `flags`,
+    the method's) and metrics.csv (rows: dicts of columns)."""
     folder = runs / name
     folder.mkdir(parents=True)
-    args = {"env": env, "seed": seed, "total_timesteps": total, "exp_name": exp, "run_name": name}
+    args = {"env": env, "seed": seed, "total_timesteps": total, "exp_name": exp, "run_name": name, **(flags or {})}
     (folder / "config.json").write_text(json.dumps({"algo": algo, "args": args}))
     lines = [",".join(COLUMNS)] + [",".join(str(row.get(c, "")) for c in COLUMNS) for row in rows]
     (folder / "metrics.csv").write_text("\n".join(lines) + "\n")
@@ -50,10 +66,11 @@ def runs(tmp_path):
     write_run(runs, "quick__Hopper-v4__ddpg__s2", "ddpg", 2, rows(500, [(300, 1), (500, 1)]))
     write_run(runs, "quick__Hopper-v4__ddpg__s3", "ddpg", 3, rows(900, [(0, 1), (0, 1)], last=500))  # unfinished
     prop = {"propensity_accuracy": 0.6, "beta_mean": 0.3}
-    write_run(runs, "quick__Hopper-v4__ddpgpp__propensity__s1", "ddpgpp", 1, rows(700, [(50, 2), (80, 0)], prop))
+    write_run(runs, "quick__Hopper-v4__ddpgpp__propensity__s1", "ddpgpp", 1, rows(700, [(50, 2), (80, 0)], prop),
+              flags=TAGS["propensity"])
     # seed 2 of ddpgpp propensity is missing; a folder run.sh moved aside is ignored
     write_run(runs, "quick__Hopper-v4__ddpgpp__propensity__s2.stale-20240101-000000", "ddpgpp", 2,
-              rows(9999, [(0, 1), (0, 1)]))
+              rows(9999, [(0, 1), (0, 1)]), flags=TAGS["propensity"])
     write_run(runs, "Pendulum-v1__td3__1__1700000000", "td3", 1, rows(-150, [(-200, 1), (-100, 1)]), exp="",
               env="Pendulum-v1")
     return runs
@@ -152,12 +169,13 @@ def test_propensity_diagnostics(tmp_path):
     # rows 500 to 1000 (100 is not past 0.1 * 1000)
     write_run(runs, "p__Hopper-v4__ddpgpp__propensity__s1", "ddpgpp", 1, propensity_rows(
         {100: (0.9, 0.1, 0.1, 0.1), 500: (0.8, 0.9, 0.9, 0.9), 900: (0.8, 1.1, 0.9, 0.9),
-         950: (0.6, 0.9, 0.3, 0.6), 1000: (0.5, 1.1, 0.5, 0.8)}, eval_at=[1000]), exp="p")
+         950: (0.6, 0.9, 0.3, 0.6), 1000: (0.5, 1.1, 0.5, 0.8)}, eval_at=[1000]), exp="p", flags=TAGS["propensity"])
     # seed 2, 2000 steps; the row at 975 has no propensity values
     write_run(runs, "p__Hopper-v4__ddpgpp__propensity__s2", "ddpgpp", 2, propensity_rows(
         {100: (0.9, 9.0, 0.1, 0.1), 500: (0.7, 0.5, 0.2, 0.4), 900: (0.7, 0.5, 0.2, 0.4), 950: (0.7, 0.5, 0.2, 0.4),
          975: None, 1000: (0.7, 0.5, 0.2, 0.4), 1500: (0.99, 1.0, 0.99, 0.99), 1800: (0.99, 1.0, 0.99, 0.99),
-         1900: (0.5, 1.0, 0.6, 0.9), 2000: (0.6, 1.0, 0.8, 0.7)}, eval_at=[1000, 2000]), exp="p", total=2000)
+         1900: (0.5, 1.0, 0.6, 0.9), 2000: (0.6, 1.0, 0.8, 0.7)}, eval_at=[1000, 2000]), exp="p", total=2000,
+        flags=TAGS["propensity"])
     # methods and envs without propensity columns: no column and no row in the propensity tables
     write_run(runs, "p__Hopper-v4__td3__s1", "td3", 1, long_rows((1, [(1, 1), (1, 1)]), (1, [(1, 1), (1, 1)])),
               exp="p", total=2000)
@@ -245,7 +263,7 @@ def two_budgets(tmp_path):
     lr = {1: (600, [(50, 1), (70, 1)]), 2: (800, [(20, 1), (30, 1)]), 10: (1000, [(45.5, 1), (45.5, 1)])}
     for seed, at_1000 in lr.items():
         write_run(runs, f"mid__HalfCheetah-v4__ddpgpp__learning-rate-1e-3__s{seed}", "ddpgpp", seed, rows(*at_1000),
-                  exp="mid", env="HalfCheetah-v4", total=1000)
+                  exp="mid", env="HalfCheetah-v4", total=1000, flags=TAGS["learning-rate-1e-3"])
     return runs
 
 
@@ -381,7 +399,7 @@ def test_wall_time(tmp_path):
                   total=2000)
     write_run(runs, "mid__HalfCheetah-v4__ddpgpp__learning-rate-1e-3__s1", "ddpgpp", 1,
               [{**row, "time": 6 * row["step"] / 100} for row in rows(1, [(1, 1), (1, 1)])], exp="mid",
-              env="HalfCheetah-v4")
+              env="HalfCheetah-v4", flags=TAGS["learning-rate-1e-3"])
     plot("--runs", runs, "--out", tmp_path / "results", "mid", block=NEITHER)
     lines = (tmp_path / "results" / "mid.md").read_text().splitlines()
     for budget in (2000, 1000):
@@ -492,7 +510,7 @@ def ranked(tmp_path):
     for (env, label), values in finals.items():
         for seed, value in enumerate(values, 1):
             write_run(runs, f"r__{env}__{label.replace(' ', '__')}__s{seed}", label.split()[0], seed,
-                      rows(value, [(value, 1), (value, 1)]), exp="r", env=env)
+                      rows(value, [(value, 1), (value, 1)]), exp="r", env=env, flags=flags_of(label))
     return runs
 
 
@@ -567,9 +585,9 @@ def test_page_takes_in_another_experiments_runs(tmp_path):
     one_row = [{"step": 1000000, "eval_return": 3000, "train_return": 2000, "train_episodes": 1}]
     for label in ("td3", "ddpgpp", "ddpgpp propensity", "ddpgpp policy-noise-0.2"):
         write_run(runs, f"hopper__Hopper-v4__{label.replace(' ', '__')}__s1", label.split()[0], 1, one_row,
-                  exp="hopper", total=1000000)
+                  exp="hopper", total=1000000, flags=flags_of(label))
     write_run(runs, "hopper__Hopper-v4__ddpgpp__no-actor-min-q__s1", "ddpgpp", 1, rows(5, [(5, 1), (5, 1)]),
-              exp="hopper")
+              exp="hopper", flags=TAGS["no-actor-min-q"])
     write_run(runs, "mujoco1m__HalfCheetah-v4__td3__s1", "td3", 1, [{"step": 5000}], exp="mujoco1m",
               env="HalfCheetah-v4", total=1000000)
     stdout = plot("--runs", runs, "--out", tmp_path / "results", block=NEITHER).stdout
@@ -587,3 +605,130 @@ def test_page_takes_in_another_experiments_runs(tmp_path):
         assert f"- {note}" in md and note in stdout
     assert sum(line.startswith("- ") for line in md.splitlines()) == 1 + 4 * 4 - 1 - 3
     assert "mujoco1m: 4 runs" in stdout and "hopper: 5 runs" in stdout
+
+
+# ---------------------------------------------------------------------------------------------
+# A run's method: from the flags it was made with, whatever its folder is named
+# ---------------------------------------------------------------------------------------------
+def made(algo, *flags):
+    """The config.json that `python <algo>.py FLAGS` writes: every flag's value as the file parses FLAGS, and argv."""
+    args = load(algo).parse_args(list(flags))
+    return {"algo": algo, "args": {**dataclasses.asdict(args), "group": [args.seed, args.num_seeds]},
+            "argv": [f"{algo}.py", *flags]}
+
+
+def write_made(runs, name, config, rows=({"step": 1000, "eval_return": 1, "train_return": 1, "train_episodes": 1},)):
+    """A run folder named `name` with that config.json and metrics.csv (rows: dicts of columns)."""
+    folder = runs / name
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(config))
+    lines = [",".join(COLUMNS)] + [",".join(str(row.get(c, "")) for c in COLUMNS) for row in rows]
+    (folder / "metrics.csv").write_text("\n".join(lines) + "\n")
+
+
+def labels_of(runs):
+    """Folder name -> the method plot.py gives its run."""
+    return {r["name"]: r["label"] for r in load_plot().load_runs(runs)[0]}
+
+
+def test_two_runs_that_differ_in_a_flag_are_two_methods_whatever_their_folders_are_named(tmp_path):
+    """Issue 48: `ddpgpp.py --env Pendulum-v1 --propensity` and `ddpgpp.py --env Pendulum-v1` in one folder (folders
+    named a and b, not as run.sh names them) are two methods, ddpgpp and ddpgpp propensity, not one ddpgpp (n=2)."""
+    runs = tmp_path / "runs"
+    for name, flags in (("a", ()), ("b", ("--propensity",))):
+        write_made(runs, name, made("ddpgpp", "--env", "Pendulum-v1", "--total-timesteps", "1000", *flags))
+    assert labels_of(runs) == {"a": "ddpgpp", "b": "ddpgpp propensity"}
+    plot("--runs", runs, "--out", tmp_path / "results", block=NEITHER)
+    md = (tmp_path / "results" / "ddpgpp.md").read_text()
+    assert "| env | steps | ddpgpp | ddpgpp propensity |" in md and "(n=2)" not in md
+
+
+def test_a_numeric_flag_makes_its_own_method_written_as_run_sh_writes_it(tmp_path):
+    """--learning-rate 1e-3 (ddpgpp.py's default 3e-4): ddpgpp learning-rate-1e-3, the value as run.sh's run names
+    write it whatever the command line's spelling (0.001); several flags in the order the command line gave them, the
+    same flags in another order the same method (the first run's label); a flag at the file's default names
+    nothing. A config without a flag, with a flag the file no longer has, or of a file that is not there: no crash."""
+    runs = tmp_path / "runs"
+    pendulum = ("--env", "Pendulum-v1", "--total-timesteps", "1000")
+    for name, flags in (("a", ()), ("b", ("--learning-rate", "1e-3")), ("c", ("--learning-rate=0.001",)),
+                        ("d", ("--batch-size", "256", "--learning-rate", "1e-4")),
+                        ("e", ("--learning-rate", "1e-4", "--batch-size=256")), ("f", ("--policy-noise", "0.0")),
+                        ("g", ("--no-actor-min-q", "--exploration-noise", "0.1", "--propensity"))):
+        write_made(runs, name, made("ddpgpp", *pendulum, *flags))
+    assert labels_of(runs) == {"a": "ddpgpp", "b": "ddpgpp learning-rate-1e-3", "c": "ddpgpp learning-rate-1e-3",
+                               "d": "ddpgpp batch-size-256 learning-rate-1e-4",
+                               "e": "ddpgpp batch-size-256 learning-rate-1e-4", "f": "ddpgpp",
+                               "g": "ddpgpp no-actor-min-q exploration-noise-0.1 propensity"}
+    method = load_plot().method
+    assert method("ddpgpp", {"env": "Hopper-v4", "propensity": True, "a_flag_gone": 3}) == "ddpgpp propensity"
+    assert method("ddpgpp", {"learning_rate": 3e-4, "policy_noise": 0.2}, ["ddpgpp.py", "--policy-n", "0.2"]) == (
+        "ddpgpp policy-noise-0.2")  # (an abbreviation argparse takes)
+    assert method("sac", {"env": "Hopper-v4", "learning_rate": 1.0}) == "sac"
+
+
+def run_sh_grids(tmp_path):
+    """Every process of every run.sh experiment (one seed each, as its --dry-run prints it): (run name, argv)."""
+    grids = (ROOT / "run.sh").read_text().split('GRIDS="', 1)[1].split('"', 1)[0]
+    found = []
+    for experiment in dict.fromkeys(re.findall(r"^(\w+) ", grids, re.M)):
+        result = run_child(["bash", str(ROOT / "run.sh"), experiment, "--dry-run", "--seeds", "1", "--output-dir",
+                            str(tmp_path / "grid"), "--", "--no-check-resources"], 60, cwd=tmp_path,
+                           env={**os.environ, "PYTHON": sys.executable})
+        assert result.returncode == 0, result.stderr
+        for line in result.stdout.splitlines():
+            if not line.startswith(("#", "run.sh: ")):
+                words = shlex.split(line)
+                argv = [Path(words[1]).name] + words[2:]
+                found.append((argv[argv.index("--run-name") + 1], argv))
+    return found
+
+
+def test_the_runs_of_run_sh_get_the_methods_of_their_run_names_whatever_their_folders_are_named(tmp_path):
+    """Each process of each run.sh grid, its config as the file writes it (with run.sh's per-env settings: learning
+    starts min(paper, steps / 10), Humanoid's learning rate 1e-4; the CleanRL-settings td3 arm's flags after them) in
+    a folder named by a number: the method of its run name (<experiment>__<env>__<method...>__s<seed>). But delay's
+    td3 --policy-frequency=2, td3.py's default: plain td3."""
+    grid = run_sh_grids(tmp_path)
+    runs = tmp_path / "runs"
+    expected = {}
+    for i, (name, argv) in enumerate(grid):
+        write_made(runs, f"{i:03d}", made(argv[0][:-3], *argv[1:]))
+        expected[f"{i:03d}"] = " ".join(name.split("__")[2:-1])
+    assert len(grid) > 50 and "td3 learning-rate-3e-4 batch-size-256 learning-starts-25000" in expected.values()
+    expected.update({i: "td3" for i, label in expected.items() if label == "td3 policy-frequency-2"})
+    assert labels_of(runs) == expected
+
+
+def test_the_committed_runs_keep_their_methods_whatever_their_folders_are_named(tmp_path):
+    """Each committed run's config.json (results/runs: made by run.sh, some resumed; HalfCheetah's with learning
+    starts 10000) in a folder named by a number: the method of its folder's name, as the pages show it."""
+    runs, expected = tmp_path / "runs", {}
+    for i, config in enumerate(sorted((ROOT / "results" / "runs").glob("*/config.json"))):
+        write_made(runs, f"{i:03d}", json.loads(config.read_text()))
+        expected[f"{i:03d}"] = " ".join(config.parent.name.split("__")[2:-1])
+    assert len(expected) > 80 and "ddpgpp learning-rate-1e-3 exploration-noise-0.1" in expected.values()
+    assert labels_of(runs) == expected
+
+
+def test_run_sh_s_per_env_settings_name_no_method(tmp_path):
+    """The flags run.sh gives every run of an env (Appendix A) name no method: learning starts 10000 on HalfCheetah
+    and min(paper, steps / 10) on any env (as the file's default, 1000, does), learning rate 1e-4 on Humanoid (where
+    the file's 3e-4 is a learning-rate arm); the CleanRL-settings td3 arm's learning starts do (run.sh's name)."""
+    runs = tmp_path / "runs"
+    cheetah, humanoid = ("--env", "HalfCheetah-v4", "--total-timesteps", "1000000"), ("--env", "Humanoid-v4")
+    for name, algo, flags in (
+            ("a", "td3", (*cheetah, "--learning-starts", "10000")),
+            ("b", "ddpgpp", (*cheetah, "--learning-starts", "10000", "--propensity")),
+            ("c", "td3", (*cheetah, "--learning-starts", "10000", "--learning-rate=3e-4", "--batch-size=256",
+                          "--learning-starts=25000")),
+            ("d", "ddpgpp", (*humanoid, "--learning-starts", "1000", "--learning-rate", "1e-4")),
+            ("e", "ddpgpp", humanoid),
+            ("f", "ddpg", cheetah),
+            ("g", "ddpgpp", ("--env", "Hopper-v4", "--total-timesteps", "2000", "--learning-starts", "200")),
+            ("h", "ddpgpp", ("--env", "Hopper-v4", "--total-timesteps", "2000")),
+            ("i", "ddpgpp", (*cheetah, "--learning-starts", "5000"))):
+        write_made(runs, name, made(algo, *flags))
+    assert labels_of(runs) == {"a": "td3", "b": "ddpgpp propensity",
+                               "c": "td3 learning-rate-3e-4 batch-size-256 learning-starts-25000", "d": "ddpgpp",
+                               "e": "ddpgpp learning-rate-3e-4", "f": "ddpg", "g": "ddpgpp", "h": "ddpgpp",
+                               "i": "ddpgpp learning-starts-5000"}
