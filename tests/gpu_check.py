@@ -14,7 +14,8 @@ With CUDA (the GPU half, about 8 minutes in all, each part under its own time bu
   grid         ./run.sh table1 --env Hopper (the paper's 10 seeds x 3 methods) packed K seeds to a process, all
                processes at once on the one GPU: the seed-steps per second of the whole grid, for several K
   compile      --compile: the compiled update equals the eager one (and draws the same noise), then its speed
-  cudagraphs   --compile --cudagraphs: the same, with the update captured in CUDA graphs
+  cudagraphs   the same, the update compiled with mode="reduce-overhead" (captured in CUDA graphs; no flag of the
+               files since --cudagraphs went: its per-seed generators were never registered with the graph)
 Without CUDA (the CPU half, what tests/test_gpu_check.py runs): correctness, sync (the harness only), speed-cpu
 and grid on the CPU, at tiny sizes (about 2 minutes on two busy cores). Each check prints one line (what, result,
 numbers) as it ends; a part that fails or runs out of time says so in one line and the next part runs. The lines
@@ -43,7 +44,7 @@ ROOT = SELF.parents[1]
 ENV, OBS, ACT = "Hopper-v4", 11, 3
 SPEED_FILES = [("td3", []), ("ddpgpp", ["--propensity"])]  # what the speed parts time
 CORRECT_FILES = [("ddpg", []), ("td3", []), ("ddpgpp", ["--propensity"])]
-MODES = {"eager": [], "compile": ["--compile"], "cudagraphs": ["--compile", "--cudagraphs"]}
+MODES = {"eager": [], "compile": ["--compile"], "cudagraphs": ["--compile"]}  # (cudagraphs: the compile mode, below)
 # The two scales: the GPU half's, and the CPU half's tiny one (seconds on two busy cores). run: flags of every run;
 # batch: of the correctness and grid runs (the speed runs take the paper's batch 100)
 SIZES = {

@@ -500,19 +500,19 @@ NETS = ("actor", "critic", "actor_target", "critic_target")
 @pytest.fixture(scope="module", params=list(DELAYS))
 def delayed(request, tmp_path_factory):
     """The networks checkpointed after the burn-in and after each of the first UPDATES updates of a
-    run with --checkpoint-every 1 (save_atomic wrapped to keep a copy of each), and the expected
+    run with --checkpoint-every 1 (torch.save wrapped to keep a copy of each), and the expected
     policy frequency."""
     name, extra, frequency = DELAYS[request.param]
     module = request.getfixturevalue(name)
-    saved, original = {}, module.save_atomic
+    saved, original = {}, torch.save
 
-    def keep(obj, path):
+    def keep(obj, f):
         if obj["step"] >= LEARNING_STARTS:
             saved[obj["step"] - LEARNING_STARTS] = copy.deepcopy({k: obj[k] for k in NETS + ("updates",)})
-        original(obj, path)
+        original(obj, f)
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(module, "save_atomic", keep)
+        mp.setattr(module.torch, "save", keep)
         run_main(module, tmp_path_factory.mktemp(request.param), *FAST, *extra, "--total-timesteps", "1000",
                  "--learning-starts", str(LEARNING_STARTS), "--stop-after-step", str(LEARNING_STARTS + UPDATES),
                  "--checkpoint-every", "1", "--eval-every", "1000", "--tau", str(TAU), "--learning-rate", "0.01")

@@ -548,7 +548,7 @@ def test_a_gif_over_its_byte_budget_keeps_every_other_frame(td3, tmp_path, capsy
     shown twice as long, until it fits (HalfCheetah's 1001 frames at 20 a second made 3.2 MB): Reacher-v4's
     50-step episode, its GIF written again under a budget of one byte less than its size."""
     args = td3.parse_args(["--env", "Reacher-v4"])
-    env = td3.make_env("Reacher-v4", 3)
+    env = td3.make_env("Reacher-v4")
     low, high = env.action_space.low, env.action_space.high
     actor = td3.make_agent(args, env.observation_space.shape[0], low.size, low, high, [torch.Generator()]).actor
     gifs = []
@@ -570,7 +570,8 @@ def test_a_mujoco_video_follows_the_body(td3):
     """Where the MuJoCo model has a tracking camera ("track"), a rendering env (--capture-video) films from it:
     Hopper-v4 moved 5 m along x is still in view, where gymnasium's default camera shows bare floor."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    env = td3.make_env("Hopper-v4", 0, render_mode="rgb_array").unwrapped
+    env = td3.make_env("Hopper-v4", render_mode="rgb_array").unwrapped
+    env.reset(seed=0)
 
     def body_pixels():  # the hopper's brown: red well above green and blue (the floor is grey, the sky blue-grey)
         frame = env.render().astype(int)

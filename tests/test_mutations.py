@@ -17,6 +17,7 @@ SOURCE = Path(os.environ.get("KIT_DIR", ROOT))
 FILES = ("ddpg.py", "td3.py", "ddpgpp.py")
 ALG, PROP = "tests/test_algorithms.py::", "tests/test_propensity.py::"
 CLI, SEEDS, RES = "tests/test_cli.py::", "tests/test_seeds.py::", "tests/test_resilience.py::"
+RESOURCES = "tests/test_resources.py::"
 LOOP = ALG + "test_loop_stores_real_final_observations_and_termination_only"
 TERMINAL = ALG + "test_terminal_transitions_do_not_bootstrap_and_the_others_do"
 DELAY = ALG + "test_actor_and_targets_change_only_on_every_policy_frequency_th_update"
@@ -164,14 +165,33 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
     "td3-q-mean-over-all-seeds": (
         "td3.py", "q.detach().mean((1, 2))", "q.detach().mean().expand(len(q))",
         [SEEDS + "test_a_stacked_update_equals_single_seed_updates[td3]", REGRESS + "[td3]"]),
-    # Resume
-    "ddpgpp-rewrites-the-whole-buffer": (
-        "ddpgpp.py", "max(saved_rows, buffer.added - buffer.capacity)", "max(0, buffer.added - buffer.capacity)",
+    # Resume, the run folders' lock, writes that fail, sizing, signals, a seed gone non-finite
+    "ddpgpp-resume-without-the-random-stream": (
+        "ddpgpp.py", 'rngs[k].set_state(ckpt["rng"]["torch"])', "rngs[k].get_state()",
         [RES + "test_stop_and_resume_equals_an_uninterrupted_run[ddpgpp]"]),
+    "ddpgpp-resume-with-a-fresh-adam": (
+        "ddpgpp.py", 'opt.load_state_dict({**opt.state_dict(), "state": stacked([c[name] for c in self.loaded])})',
+        "opt.state_dict()",
+        [RES + "test_stop_and_resume_equals_an_uninterrupted_run[ddpgpp]",
+         RES + "test_resume_restores_exactly_what_was_saved"]),
     "ddpg-no-refill": (
-        "ddpg.py", "update_after = start_step + args.learning_starts if refill else args.learning_starts",
-        "update_after = args.learning_starts",
+        "ddpg.py", "update_after = args.learning_starts + start_step - buffer.added", "update_after = args.learning_starts",
         [RES + "test_resume_without_a_buffer_refills_it_before_the_next_update"]),
+    "td3-no-lock": (
+        "td3.py", "fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)", "f.seek(0)",
+        [RES + "test_a_run_folder_has_one_writer_at_a_time"]),
+    "ddpgpp-failed-write-leaves-its-file": (
+        "ddpgpp.py", "tmp.unlink(missing_ok=True)", "tmp.exists()",
+        [RESOURCES + "test_a_failed_checkpoint_stops_the_run_at_once_leaving_no_file_that_no_checkpoint_names[800]"]),
+    "td3-memory-unchecked": (
+        "td3.py", "memory > MARGIN * min(free.values())", "memory > 10 * min(free.values())",
+        [RESOURCES + "test_the_free_memory_is_the_lowest_of_the_host_and_every_cgroup_limit_above_the_process"]),
+    "ddpgpp-sigterm-not-caught": (
+        "ddpgpp.py", "for s in (signal.SIGINT, signal.SIGTERM)}", "for s in (signal.SIGINT,)}",
+        [RES + "test_a_signal_leaves_a_checkpoint_and_a_valid_csv[15]"]),
+    "ddpg-a-non-finite-seed-ends-the-group": (
+        "ddpg.py", "        if not alive.any():\n            fail(", "        if not alive.all():\n            fail(",
+        [SEEDS + "test_a_seed_whose_loss_goes_non_finite_ends_alone"]),
     # Step 6, and the networks and their initialisation
     "ddpg-soft-update-under-autograd": (
         "ddpg.py", "@torch.no_grad()  # else each in-place step is recorded by autograd", "#",
@@ -254,7 +274,7 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         "ddpgpp.py", '"discount factor", "[0, 1)")', '"discount factor", "[0, 1]")',
         [CLI + "test_a_value_past_a_meaningful_end_is_refused[ddpgpp-gamma-1]"]),
     "td3-help-without-domains": (
-        "td3.py", 'help=f.metadata["help"] + domain)', 'help=f.metadata["help"])',
+        "td3.py", 'help=f.metadata["help"] + f" (in {domain})" * bool(domain))', 'help=f.metadata["help"])',
         [CLI + "test_help_lists_every_flag_with_its_help_default_and_domain[td3]"]),
 }
 

@@ -71,14 +71,15 @@ def test_a_committed_policy_computes_its_probes_actions_on_any_cpu(name):
     last = list(csv.DictReader(open(RUNS / name / "metrics.csv")))[-1]
     assert policy["step"] == int(last["step"]) == policy["args"]["total_timesteps"]
     module = load(policy["algo"])
-    env = module.make_env(policy["env"], policy["seed"] + 100)
+    env = module.make_env(policy["env"])
     first = env.reset(seed=policy["seed"] + 100)[0]
     obs, actions = (torch.as_tensor(policy["probe"][key]) for key in ("obs", "actions"))
     assert len(obs) == len(actions) > 1 and np.allclose(obs[0], first, rtol=1e-5, atol=1e-6)
     actor = module.Actor(policy["obs_dim"], policy["act_dim"], policy["hidden_size"], env.action_space.low,
                          env.action_space.high, generators(1))
-    module.put_slice(actor.named_parameters(), policy["actor"], 0)
     with torch.no_grad():
+        for key, t in actor.named_parameters():
+            t[0] = policy["actor"][key]
         computed = actor(obs[None])[0]
     assert torch.allclose(computed, actions, rtol=0, atol=1e-4 * float(actor.scale.max()))
     assert not torch.allclose(actions[0], actions[-1], atol=1e-3)  # (a policy that moves, not one held still)

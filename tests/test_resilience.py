@@ -57,18 +57,21 @@ def same_state(a, b):
 
 def resume_and_save(module, *argv):
     """What --resume loads (argv: the run's flags and --resume), saved again at once by the same plumbing main uses,
-    with no step between: Checkpoints, restore and save."""
+    with no step between: Run, restore and save."""
     args = module.parse_args([str(a) for a in FAST + list(argv)])
     seeds = list(range(args.seed, args.seed + args.num_seeds))
-    envs = [module.make_env(args.env, seed) for seed in seeds]
+    envs = [module.make_env(args.env) for seed in seeds]
+    for env, seed in zip(envs, seeds):
+        env.reset(seed=seed), env.action_space.seed(seed), env.observation_space.seed(seed)
     obs_dim, act_dim, space = envs[0].observation_space.shape[0], envs[0].action_space.shape[0], envs[0].action_space
     rngs = [torch.Generator().manual_seed(seed) for seed in seeds]
     agent = module.make_agent(args, obs_dim, act_dim, space.low, space.high, rngs)
-    checkpoints = module.Checkpoints(args, seeds, obs_dim, act_dim)
-    ended = [ckpt["episode_boundary"] for ckpt in checkpoints.loaded]
-    buffer = module.ReplayBuffer(len(seeds), min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, "cpu")
-    step, updates, _ = checkpoints.restore(agent, buffer, rngs, envs)
-    checkpoints.save(step, updates, agent, buffer, rngs, envs, ended, np.ones(len(seeds), dtype=bool))
+    run = module.Run(args, seeds, torch.device("cpu"), agent, obs_dim, act_dim)
+    ended = [ckpt["episode_boundary"] for ckpt in run.loaded]
+    buffer = module.ReplayBuffer(len(seeds), run.capacity, obs_dim, act_dim, "cpu")
+    step, updates = run.restore(agent, buffer, rngs, envs)
+    run.save(step, updates, agent, buffer, rngs, envs, ended, np.ones(len(seeds), dtype=bool))
+    module.release()
     return buffer
 
 
@@ -77,24 +80,21 @@ def folder_bytes(folder):
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def chunk_rows(folder):
-    """The buffer chunk files of a run folder: {name: rows}."""
-    return {p.name: len(np.load(p)) for p in sorted((folder / "buffer").glob("*.npy"))}
+def buffer_rows(folder):
+    """The replay buffer files of a run folder: {name: rows}."""
+    return {p.name: len(np.load(p)) for p in sorted(folder.glob("buffer-*.npy"))}
 
 
 def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path, capsys):
     """Stopped at an episode boundary and resumed with no extra flag: the same metrics.csv and final
-    networks as an uninterrupted run (and no word of a mid-episode resume). The buffer went to disk in three
-    increments (rolling checkpoints at 400 and 800, the stop at 1000), each one only the rows added since the
-    previous."""
+    networks as an uninterrupted run (and no word of a mid-episode resume). The buffer went to disk with each
+    checkpoint (rolling ones at 400 and 800, the stop at 1000), each file replacing the last."""
     run(algo, tmp_path, "whole", "--total-timesteps", 1400)
     run(algo, tmp_path, "split", "--total-timesteps", 1400, "--stop-after-step", 1000, "--checkpoint-every", 400)
     first = torch.load(tmp_path / "split" / "model.pt", weights_only=False)
     assert first["step"] == 1000 and first["episode_boundary"] and first["buffer"]["added"] == 1000
-    assert chunk_rows(tmp_path / "split") == {"000000000000-000000000400-of-1400.npy": 400,  # (a ring of at most
-                                              "000000000400-000000000800-of-1400.npy": 400,  # --total-timesteps
-                                              "000000000800-000000001000-of-1400.npy": 200}  # rows)
-    assert [name for *_, name in first["buffer"]["chunks"]] == list(chunk_rows(tmp_path / "split"))
+    assert buffer_rows(tmp_path / "split") == {"buffer-1000.npy": 1000}  # (a ring of --total-timesteps rows)
+    assert first["buffer"] == {"file": "buffer-1000.npy", "added": 1000, "capacity": 1400}
     assert len(rows(tmp_path / "split" / "metrics.csv")) == 5  # rows at 200, 400, ..., 1000
     capsys.readouterr()
     train(algo, "--total-timesteps", 1400, "--resume", str(tmp_path / "split" / "model.pt"), "--checkpoint-every", 400)
@@ -110,15 +110,15 @@ def test_resume_restores_exactly_what_was_saved(ddpgpp, tmp_path):
     """Resuming and saving at once writes back the same networks, optimizers, step, RNGs and buffer."""
     run(ddpgpp, tmp_path, "r", "--total-timesteps", 1400, "--stop-after-step", 700, "--propensity")
     path = tmp_path / "r" / "model.pt"
-    saved, chunks = torch.load(path, weights_only=False), chunk_rows(tmp_path / "r")
+    saved, files = torch.load(path, weights_only=False), buffer_rows(tmp_path / "r")
     buffer = resume_and_save(ddpgpp, "--total-timesteps", 1400, "--resume", path, "--propensity")
     again = torch.load(path, weights_only=False)
     assert saved["step"] == again["step"] == 700 and saved["updates"] == again["updates"] == 400
     for key in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt", "rng", "buffer"):
         assert same_state(saved[key], again[key]), key
-    assert chunk_rows(tmp_path / "r") == chunks == {"000000000000-000000000700-of-1400.npy": 700}  # nothing new
+    assert buffer_rows(tmp_path / "r") == files == {"buffer-700.npy": 700}
     assert buffer.added == buffer.size == 700
-    assert torch.equal(buffer.data[0, :700], torch.from_numpy(np.load(tmp_path / "r" / "buffer" / next(iter(chunks)))))
+    assert torch.equal(buffer.data[0, :700], torch.from_numpy(np.load(tmp_path / "r" / "buffer-700.npy")))
 
 
 def test_resume_drops_rows_past_the_checkpoint_and_a_partial_line(td3, tmp_path):
@@ -220,29 +220,30 @@ def test_a_second_ctrl_c_exits_at_once(ddpgpp, tmp_path, monkeypatch):
     assert signal.getsignal(signal.SIGINT) == handler_before  # the run restored the caller's handler
 
 
-@pytest.mark.parametrize("where", ["chunk-half-written", "chunk-written", "model-half-written", "model-written",
+@pytest.mark.parametrize("where", ["buffer-half-written", "buffer-written", "model-half-written", "model-written",
                                    "after-the-rename"])
 def test_a_kill_during_a_checkpoint_leaves_a_checkpoint_that_resumes_exactly(td3, tmp_path, monkeypatch, where):
-    """Killed at each point of the rolling checkpoint at step 800 (a half-written chunk, the chunk written but
-    not named, a half-written model.pt, model.pt written but not renamed, renamed but the old chunks not yet
-    cleaned up): the checkpoint on disk loads, and resuming from it gives the uninterrupted run's metrics.
-    The kill is made where the file is renamed into place (os.replace), the file written so far cut to half of
-    it for a half-written one: what a kill leaves on disk, whatever writes the file."""
+    """Killed at each point of the rolling checkpoint at step 800 (a half-written buffer-800.npy, that file written
+    but no model.pt naming it, a half-written model.pt.new, that file written but not renamed, renamed but the old
+    buffer file not yet removed): the checkpoint on disk loads, and resuming from it gives the uninterrupted run's
+    metrics. The kill is made where a file is renamed into place (os.replace), the file written so far cut to half
+    of it for a half-written one: what a kill leaves on disk, whatever writes the file."""
     run(td3, tmp_path, "whole", "--total-timesteps", 1200, "--checkpoint-every", 400)
     real_replace, models = os.replace, []
 
     def replace(src, dst):
         name = os.path.basename(dst)
-        chunk = os.path.basename(os.path.dirname(dst)) == "buffer" and "-000000000800-" in name  # step 800's chunk
-        model = name == "model.pt" and len(models) == 1  # the second model.pt, step 800's
-        if (chunk and where.startswith("chunk")) or (model and where.startswith("model")):
+        at = {"buffer-half-written": name == "buffer-800.npy", "model-half-written": name == "model.pt.new" and len(models) == 1,
+              "model-written": name == "model.pt" and len(models) == 1}.get(where)  # (models: the renames before)
+        if at:
             if where.endswith("half-written"):
                 os.truncate(src, os.path.getsize(src) // 2)
             raise KeyboardInterrupt
         real_replace(src, dst)
         if name == "model.pt":
             models.append(dst)
-        if model and where == "after-the-rename":
+        if (where == "after-the-rename" and name == "model.pt" and len(models) == 2
+                or where == "buffer-written" and name == "buffer-800.npy"):
             raise KeyboardInterrupt
 
     monkeypatch.setattr(os, "replace", replace)
@@ -253,8 +254,8 @@ def test_a_kill_during_a_checkpoint_leaves_a_checkpoint_that_resumes_exactly(td3
     assert ckpt["step"] == (800 if where == "after-the-rename" else 400)
     train(td3, "--total-timesteps", 1200, "--resume", str(tmp_path / "r" / "model.pt"), "--checkpoint-every", 400)
     assert rows(tmp_path / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
-    named = torch.load(tmp_path / "r" / "model.pt", weights_only=False)["buffer"]["chunks"]
-    assert set(chunk_rows(tmp_path / "r")) == {name for *_, name in named}
+    named = torch.load(tmp_path / "r" / "model.pt", weights_only=False)["buffer"]["file"]
+    assert set(buffer_rows(tmp_path / "r")) == {named} == {"buffer-1200.npy"}
 
 
 @pytest.fixture
@@ -303,9 +304,9 @@ def test_refuses_to_overwrite_another_run(algo, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-# Resume refusals: a checkpoint of another env, network, seed or step, or with a buffer chunk missing; each a
+# Resume refusals: a checkpoint of another env, network, seed or step, or with its buffer file missing; each a
 # one line error before anything changes. A td3 run stopped at step 700, mid-episode (Pendulum's episodes are
-# 200 steps), its buffer in chunks
+# 200 steps), its buffer in buffer-700.npy
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def stopped(tmp_path_factory):
@@ -349,13 +350,13 @@ def test_resume_refuses_a_budget_that_ends_at_or_before_the_checkpoints_step(td3
     assert words in refusal(td3, stopped, *flags)
 
 
-def test_resume_refuses_a_checkpoint_whose_buffer_chunk_is_missing(td3, stopped, tmp_path):
-    """One of the chunks model.pt names deleted: refused, naming it."""
+def test_resume_refuses_a_checkpoint_whose_buffer_file_is_missing(td3, stopped, tmp_path):
+    """The buffer file model.pt names deleted: refused, naming it."""
     shutil.copytree(stopped.parent, tmp_path / "r")
-    chunk = torch.load(stopped, weights_only=False)["buffer"]["chunks"][0][2]
-    (tmp_path / "r" / "buffer" / chunk).unlink()
+    name = torch.load(stopped, weights_only=False)["buffer"]["file"]
+    (tmp_path / "r" / name).unlink()
     message = refusal(td3, tmp_path / "r" / "model.pt", "--total-timesteps", 1000)
-    assert f"names the buffer chunk buffer/{chunk}, which is missing" in message
+    assert f"names the buffer {name}: missing" in message
 
 
 def test_a_mid_episode_resume_says_so_and_starts_a_new_episode(td3, stopped, tmp_path, capsys):
@@ -386,19 +387,18 @@ def add_row(buffer, i):
 
 
 @pytest.mark.parametrize("capacity, added", [(5, 7), (10, 4)])
-def test_buffer_chunks_restore_in_ring_order(algo, capacity, added, tmp_path):
-    """Chunks written from a ring of 5 restore each transition t in row t % capacity, for each seed: a wrapped ring
-    under its own capacity exactly as it was, one that has not wrapped under a larger one (a run extended by
-    --total-timesteps) as its rows; the next transition replaces the oldest."""
-    buffer, folders, chunks = algo.ReplayBuffer(2, 5, 1, 1, "cpu"), [tmp_path / "s0", tmp_path / "s1"], [[], []]
-    for folder in folders:  # each seed's run folder
-        folder.mkdir()
-    for i in range(added):  # chunks after transition 3 and after the last
+def test_buffer_files_restore_in_ring_order(algo, capacity, added, tmp_path):
+    """Each seed's rows saved from a ring of 5 (save_rows) restore each transition t in row t % capacity (load_rows):
+    a wrapped ring under its own capacity exactly as it was, one that has not wrapped under a larger one (a run
+    extended by --total-timesteps) as its rows; the next transition replaces the oldest."""
+    buffer, paths = algo.ReplayBuffer(2, 5, 1, 1, "cpu"), [tmp_path / "s0.npy", tmp_path / "s1.npy"]
+    for i in range(added):
         add_row(buffer, i)
-        if i in (3, added - 1):
-            chunks = [algo.save_chunk(folders[k], buffer, k, chunks[k], 0 if i == 3 else 4, []) for k in (0, 1)]
+    for k, path in enumerate(paths):
+        algo.save_rows(path, buffer, k)
     restored = algo.ReplayBuffer(2, capacity, 1, 1, "cpu")
-    algo.load_buffer(folders, restored, [{"chunks": c, "added": added, "capacity": 5} for c in chunks])
+    for k, path in enumerate(paths):
+        algo.load_rows(path, restored, k, added)
     kept = list(range(added))[-5:]  # what the ring held
     assert restored.added == added and restored.size == len(kept)
     if capacity == 5:
@@ -477,7 +477,7 @@ def test_an_error_inside_the_loop_lets_go_of_the_run_folders(ddpgpp, tmp_path, m
     monkeypatch.setattr(ddpgpp, "update", update)
     with pytest.raises(RuntimeError, match="an update that fails"):
         train(ddpgpp, "--total-timesteps", 600, "--num-seeds", 2, "--output-dir", tmp_path, "--run-name", "r{seed}")
-    assert ddpgpp.HELD == {}
+    assert ddpgpp.HELD == []
     for seed in (1, 2):
         with open(tmp_path / f"r{seed}" / ".lock", "a+") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises BlockingIOError where still held

@@ -14,7 +14,7 @@ import torch
 
 from algo_helpers import error_of, generators, kill_group, seconds
 from conftest import KIT_DIR
-from test_resilience import FAST, chunk_rows, rows, run, train
+from test_resilience import FAST, buffer_rows, rows, run, train
 
 OBS, ACT, ROW = 3, 1, 4 * (2 * 3 + 1 + 2)  # Pendulum's sizes, and the bytes of a buffer row (x, u, r, d, x')
 PARAMS = {1: 1217 + 1249, 2: 1217 + 2 * 1249}  # hidden 32: actor 3-32-32-1, each critic 4-32-32-1 (weights + biases)
@@ -27,54 +27,45 @@ def agent_of(module, argv):
     return args, module.make_agent(args, OBS, ACT, np.array([-2.0]), np.array([2.0]), generators(args.num_seeds))
 
 
-@pytest.mark.parametrize("argv, rows_kept, extra_rows", [
-    (["--total-timesteps", 5000], 5000, 0),  # the ring holds every step: capped at the budget, never wraps
-    (["--total-timesteps", 5000, "--buffer-size", 2000, "--checkpoint-every", 1000], 2000, 2000),  # wraps
-    (["--total-timesteps", 5000, "--buffer-size", 2000], 2000, 4000),  # wraps, one checkpoint at the end
-    (["--total-timesteps", 5000, "--no-save-buffer"], 5000, None)])
-def test_needs_counts_the_capped_buffer_the_networks_and_the_checkpoints(algo, argv, rows_kept, extra_rows):
-    """Memory: 3 seeds' rows x 36 bytes, 3 x the parameters (gradients, two Adam moments) and one piece; disk:
-    8 x the parameters (model.pt's networks, targets and moments, twice) and the chunks, by hand."""
+@pytest.mark.parametrize("argv, rows_kept, saved", [
+    (["--total-timesteps", 5000], 5000, True),  # the ring holds every step: capped at the budget, never wraps
+    (["--total-timesteps", 5000, "--buffer-size", 2000, "--checkpoint-every", 1000], 2000, True),  # wraps
+    (["--total-timesteps", 5000, "--no-save-buffer"], 5000, False)])
+def test_needs_counts_the_capped_buffer_the_networks_and_the_checkpoints(algo, argv, rows_kept, saved):
+    """Memory: 3 seeds' rows x 36 bytes and 3 x the parameters (gradients, two Adam moments); disk: 8 x the
+    parameters (model.pt's networks, targets and moments, twice) and the buffer's rows twice (the last checkpoint's
+    file and the next's), by hand."""
     args, agent = agent_of(algo, [*argv, "--num-seeds", 3])
     params = 4 * 3 * PARAMS[CRITICS[algo.ALGO]]
     memory, disk = algo.needs(args, agent, OBS, ACT)
-    assert memory == 3 * rows_kept * ROW + 3 * params + 2**26
-    assert disk == 8 * params + (0 if extra_rows is None else 3 * (rows_kept + extra_rows) * ROW)
+    assert memory == 3 * rows_kept * ROW + 3 * params
+    assert disk == 8 * params + saved * 2 * 3 * rows_kept * ROW
 
 
-def fake_machine(root, version, available_kb=8_000_000):
-    """A /proc and a cgroup tree whose tightest memory limit is 1.5 GB, on the process's parent cgroup: limit 3 GB,
-    usage 2 GB of which 0.5 GB inactive file cache (the process's own cgroup has no limit, the root is ignored)."""
+def fake_machine(root, available_kb=8_000_000):
+    """A /proc and a cgroup (v2) tree whose tightest memory limit is 1.5 GB, on the process's parent cgroup: limit
+    3 GB, usage 2 GB of which 0.5 GB inactive file cache (the process's own cgroup has no limit)."""
     proc, cgroup = root / "proc", root / "cgroup"
     (proc / "self").mkdir(parents=True)
     (proc / "meminfo").write_text(f"MemTotal: 99999999 kB\nMemAvailable:   {available_kb} kB\nCached: 5 kB\n")
-    own, parent = (cgroup / ("memory" if version == "v1" else "") / "kit" / "run").resolve(), None
-    parent = own.parent
+    own = (cgroup / "kit" / "run").resolve()
     own.mkdir(parents=True)
-    if version == "v1":
-        (proc / "self" / "cgroup").write_text("5:cpu,cpuacct:/kit/run\n4:memory:/kit/run\n0::/\n")
-        files = {own: (9223372036854771712, 10**9, "inactive_file 7\ntotal_inactive_file 0\n"),
-                 parent: (3 * GB, 2 * GB, "inactive_file 1\ntotal_inactive_file 500000000\n")}
-        for folder, (limit, usage, stat) in files.items():
-            (folder / "memory.limit_in_bytes").write_text(f"{limit}\n")
-            (folder / "memory.usage_in_bytes").write_text(f"{usage}\n")
-            (folder / "memory.stat").write_text(stat)
-    else:
-        (proc / "self" / "cgroup").write_text("0::/kit/run\n")
-        (cgroup / "cgroup.controllers").write_text("cpu memory\n")
-        files = {own: ("max", 10**9, "anon 5\ninactive_file 0\n"),
-                 parent: (3 * GB, 2 * GB, "active_file 9\ninactive_file 500000000\n")}
-        for folder, (limit, usage, stat) in files.items():
-            (folder / "memory.max").write_text(f"{limit}\n")
-            (folder / "memory.current").write_text(f"{usage}\n")
-            (folder / "memory.stat").write_text(stat)
+    (proc / "self" / "cgroup").write_text("0::/kit/run\n")
+    (cgroup / "cgroup.controllers").write_text("cpu memory\n")
+    files = {own: ("max", 10**9, "anon 5\ninactive_file 0\n"),
+             own.parent: (3 * GB, 2 * GB, "active_file 9\ninactive_file 500000000\n")}
+    for folder, (limit, usage, stat) in files.items():
+        (folder / "memory.max").write_text(f"{limit}\n")
+        (folder / "memory.current").write_text(f"{usage}\n")
+        (folder / "memory.stat").write_text(stat)
     return proc, cgroup
 
 
-@pytest.mark.parametrize("version", ["v1", "v2"])
-def test_the_free_memory_is_the_lowest_of_the_host_and_every_cgroup_limit_above_the_process(
-        td3, tmp_path, monkeypatch, version):
-    proc, cgroup = fake_machine(tmp_path, version)
+def test_the_free_memory_is_the_lowest_of_the_host_and_every_cgroup_limit_above_the_process(td3, tmp_path,
+                                                                                             monkeypatch):
+    """The host's MemAvailable and the tightest of the cgroup limits above the process; a run over 0.9 of it is
+    refused in one line, nothing made, and --no-check-resources lets it start."""
+    proc, cgroup = fake_machine(tmp_path)
     monkeypatch.setattr(td3, "PROC", proc)
     monkeypatch.setattr(td3, "CGROUP", cgroup)
     monkeypatch.delenv("SLURM_MEM_PER_NODE", raising=False)
@@ -85,35 +76,33 @@ def test_the_free_memory_is_the_lowest_of_the_host_and_every_cgroup_limit_above_
     assert td3.free_memory(torch.device("cpu"))["SLURM"] == 3000 * 2**20
     monkeypatch.setenv("SLURM_MEM_PER_NODE", "700")
     assert td3.free_memory(torch.device("cpu"))["SLURM"] == 700 * 2**20
-    # A 1.45 GB buffer (40M rows of 36 bytes): over 0.9 of the cgroup's 1.5 GB, refused in one line, nothing made
     monkeypatch.delenv("SLURM_MEM_PER_NODE")
     monkeypatch.delenv("SLURM_MEM_PER_CPU")
+    # A 1.44 GB buffer (40M rows of 36 bytes): over 0.9 of the cgroup's 1.5 GB, refused in one line, nothing made
     argv = [*FAST, "--total-timesteps", "40000000", "--buffer-size", "40000000", "--output-dir", str(tmp_path / "runs"),
             "--run-name", "r"]
     message = error_of(td3, argv)
-    assert "\n" not in message and "the run needs 1.51 GB of memory at its peak" in message, message
+    assert "\n" not in message and "the run needs 1.44 GB of memory at its peak" in message, message
     assert "cgroup 1.50 GB" in message and "host 8.19 GB" in message and "--num-seeds" in message, message
     assert not (tmp_path / "runs").exists()
+    td3.main([*argv, "--no-check-resources", "--stop-after-step", "350"])
+    assert int(rows(tmp_path / "runs" / "r" / "metrics.csv")[-1]["step"]) == 350
 
 
 def test_without_a_readable_limit_the_run_says_so_and_goes_on(ddpg, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(ddpg, "PROC", tmp_path / "no-proc")
     monkeypatch.setattr(ddpg, "CGROUP", tmp_path / "no-cgroup")
-    for name in ("SLURM_MEM_PER_NODE", "SLURM_MEM_PER_CPU"):
-        monkeypatch.delenv(name, raising=False)
     run(ddpg, tmp_path, "r", "--total-timesteps", 400)
     assert "cannot read the free memory of this machine" in capsys.readouterr().out
     assert int(rows(tmp_path / "r" / "metrics.csv")[-1]["step"]) == 400
 
 
-def test_a_run_over_slurms_allocation_is_refused_and_the_override_lets_it_start(ddpgpp, tmp_path, monkeypatch):
+def test_a_run_over_slurms_allocation_is_refused(ddpgpp, tmp_path, monkeypatch):
     monkeypatch.setenv("SLURM_MEM_PER_NODE", "1024")  # 1 GiB; the run's buffer alone is 1.8 GB
     argv = ["--total-timesteps", 50_000_000, "--buffer-size", 50_000_000, "--output-dir", tmp_path, "--run-name", "r"]
     message = error_of(ddpgpp, [str(a) for a in FAST + argv])
-    assert "the run needs 1.87 GB of memory" in message and "SLURM 1.07 GB" in message, message
+    assert "the run needs 1.80 GB of memory" in message and "SLURM 1.07 GB" in message, message
     assert not (tmp_path / "r").exists()
-    train(ddpgpp, *argv, "--no-check-resources", "--stop-after-step", 350)
-    assert int(rows(tmp_path / "r" / "metrics.csv")[-1]["step"]) == 350
 
 
 def test_the_gpu_memory_is_checked_on_cuda(td3, tmp_path, monkeypatch):
@@ -123,9 +112,8 @@ def test_the_gpu_memory_is_checked_on_cuda(td3, tmp_path, monkeypatch):
     assert td3.free_memory(torch.device("cuda")) == {"GPU": 100 * 10**6}
     args, agent = agent_of(td3, ["--total-timesteps", 4_000_000, "--buffer-size", 4_000_000, "--output-dir", tmp_path])
     with pytest.raises(SystemExit) as refused:
-        with td3.allocate_buffer(args, agent, [1], OBS, ACT, torch.device("cuda")):
-            pass
-    assert "0.21 GB of GPU memory" in refused.value.code and "GPU 0.10 GB" in refused.value.code, refused.value.code
+        td3.check_fits(args, torch.device("cuda"), agent, [tmp_path / "r"], OBS, ACT)
+    assert "0.14 GB of GPU memory" in refused.value.code and "GPU 0.10 GB" in refused.value.code, refused.value.code
 
 
 def test_a_run_whose_checkpoints_do_not_fit_on_the_disk_is_refused(ddpg, tmp_path, monkeypatch):
@@ -158,17 +146,15 @@ def load_ckpt_buffer(folder):
     return torch.load(folder / "model.pt", weights_only=False)["buffer"]
 
 
-def test_an_extended_run_keeps_its_chunks_and_continues_exactly(ddpgpp, tmp_path):
-    """1200 steps (a ring of 1200 rows), then extended to 1600 (1600 rows): the rows keep their numbering, the first
-    chunks are not written again, and the metrics are those of one 1600-step run."""
+def test_an_extended_run_keeps_its_rows_and_continues_exactly(ddpgpp, tmp_path):
+    """1200 steps (a ring of 1200 rows), then extended to 1600 (1600 rows): the rows keep their numbering, and the
+    metrics are those of one 1600-step run."""
     run(ddpgpp, tmp_path, "whole", "--total-timesteps", 1600, "--checkpoint-every", 400)
     run(ddpgpp, tmp_path, "r", "--total-timesteps", 1200, "--checkpoint-every", 400)
-    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "r" / "buffer").iterdir()}
-    assert set(before) == {f"{a:012d}-{a + 400:012d}-of-1200.npy" for a in (0, 400, 800)}
+    assert buffer_rows(tmp_path / "r") == {"buffer-1200.npy": 1200}
     train(ddpgpp, "--total-timesteps", 1600, "--resume", tmp_path / "r" / "model.pt", "--checkpoint-every", 400)
-    after = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "r" / "buffer").iterdir()}
-    assert before == {k: after[k] for k in before}, "a chunk was written again"
-    assert set(after) - set(before) == {"000000001200-000000001600-of-1600.npy"}
+    assert buffer_rows(tmp_path / "r") == {"buffer-1600.npy": 1600}
+    assert load_ckpt_buffer(tmp_path / "r") == {"file": "buffer-1600.npy", "added": 1600, "capacity": 1600}
     assert rows(tmp_path / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
 
 
@@ -177,7 +163,8 @@ def test_a_checkpoint_written_before_the_cap_resumes_exactly(ddpg, tmp_path, mon
     with monkeypatch.context() as m:
         uncapped(ddpg, m)
         run(ddpg, tmp_path, "r", "--total-timesteps", 1400, "--stop-after-step", 1000)
-    assert set(chunk_rows(tmp_path / "r")) == {"000000000000-000000001000-of-1000000.npy"}
+    assert buffer_rows(tmp_path / "r") == {"buffer-1000.npy": 1000}
+    assert load_ckpt_buffer(tmp_path / "r")["capacity"] == 10**6
     train(ddpg, "--total-timesteps", 1400, "--resume", tmp_path / "r" / "model.pt")
     assert rows(tmp_path / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
 
@@ -202,22 +189,23 @@ def full_disk(module, monkeypatch, window):
 
 
 def unnamed_files(folder):
-    """The files of a run folder that its model.pt does not name: buffer chunks, and .tmp or .new files."""
-    named = {c[2] for c in torch.load(folder / "model.pt", weights_only=False)["buffer"]["chunks"]}
+    """The files of a run folder that its model.pt does not name: buffer files, and .tmp or .new files."""
+    named = torch.load(folder / "model.pt", weights_only=False)["buffer"]["file"]
     return sorted(p.name for p in folder.rglob("*") if p.is_file() and (p.suffix in (".tmp", ".new")
-                                                                         or p.parent.name == "buffer"
-                                                                         and p.name not in named))
+                                                                         or p.name.startswith("buffer-")
+                                                                         and p.name != named))
 
 
 def fail_checkpoint_of(module, monkeypatch, step, seed=None):
-    """model.pt of `step` (of seed `seed`, else of every seed) cannot be written: ENOSPC, after its chunk was."""
-    real = module.save_atomic
+    """model.pt of `step` (of seed `seed`, else of every seed) cannot be written: ENOSPC, after its buffer file was
+    (torch.save fails as a full disk makes it fail)."""
+    real = torch.save
 
-    def save_atomic(state, path):
+    def save(state, f):
         if state["step"] == step and seed in (None, state["seed"]):
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
-        real(state, path)
-    monkeypatch.setattr(module, "save_atomic", save_atomic)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(state, f)
+    monkeypatch.setattr(module.torch, "save", save)
 
 
 def stopped_at(module, tmp_path, total):
@@ -229,10 +217,9 @@ def stopped_at(module, tmp_path, total):
 @pytest.mark.parametrize("total", [1200, 800])  # step 800's checkpoint: a rolling one, the final one
 def test_a_failed_checkpoint_stops_the_run_at_once_leaving_no_file_that_no_checkpoint_names(ddpgpp, total, tmp_path,
                                                                                             monkeypatch):
-    """The checkpoint of step 800 fails after its buffer chunk was written (a full disk): the run stops there with
-    one line naming the last whole checkpoint (step 400) and how to resume; the chunk is removed (before: each
-    failed checkpoint left a chunk that no checkpoint named, a larger one each time); the resume ends as the
-    uninterrupted run."""
+    """The checkpoint of step 800 fails after its buffer file was written (a full disk): the run stops there with
+    one line naming the last whole checkpoint (step 400) and how to resume; the buffer file is removed (else each
+    failed checkpoint would leave one that no checkpoint names); the resume ends as the uninterrupted run."""
     run(ddpgpp, tmp_path, "whole", "--total-timesteps", total, "--checkpoint-every", 400)
     fail_checkpoint_of(ddpgpp, monkeypatch, 800)
     path = tmp_path / "r" / "model.pt"
@@ -299,33 +286,6 @@ def test_a_real_full_disk_is_said_in_one_line_and_nothing_is_lost(ddpg, tmp_path
         assert torch.load(disk / "r" / "model.pt", weights_only=False)["step"] == 1200
     finally:
         subprocess.run(["umount", str(disk)])
-
-
-@pytest.mark.skipif(sys.platform != "linux", reason="reads the kernel's table of locks in /proc")
-def test_runs_started_together_check_one_after_the_other(tmp_path):
-    """While the lock is held (as by a run sizing itself and writing its buffer), another run that reaches it waits
-    before it makes anything; once released, it starts. (The lock of a temporary folder of the test's own, so that
-    no other test's run takes it.)"""
-    import fcntl
-    path = tmp_path / "ddpg-kit.lock"
-    lock = os.open(path, os.O_RDONLY | os.O_CREAT, 0o666)
-    fcntl.flock(lock, fcntl.LOCK_EX)
-    child = subprocess.Popen([sys.executable, str(KIT_DIR / "ddpg.py"), *FAST, "--total-timesteps", "400",
-                              "--output-dir", str(tmp_path), "--run-name", "r"], start_new_session=True,
-                             env={**os.environ, "TMPDIR": str(tmp_path)}, stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT)
-    try:
-        deadline = time.time() + seconds(120)
-        while not any(line.split()[1:3] == ["->", "FLOCK"] and line.split()[5] == str(child.pid)
-                      for line in Path("/proc/locks").read_text().splitlines()):
-            assert child.poll() is None and time.time() < deadline, "the child never waited at the lock"
-            time.sleep(0.1)
-        assert not (tmp_path / "r").exists()  # waiting at the lock, nothing made
-        os.close(lock)
-        assert child.wait(timeout=seconds(120)) == 0, child.stdout.read()
-        assert (tmp_path / "r" / "model.pt").exists()
-    finally:
-        kill_group(child)
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="reads the resident size in /proc")

@@ -474,9 +474,10 @@ def test_bench_against_another_checkout_gives_each_configurations_ratio(tmp_path
 
 # The smoke grid's process (Pendulum-v1, ddpgpp, hidden 256, 2 seeds, 2000 steps), sized by hand: the buffer
 # 2 x 2000 rows x 36 bytes; per seed an actor 3-256-256-1 (67073 weights and biases) and two critics 4-256-256-1
-# (67329 each); memory = buffer + 3 x 4 bytes x parameters + a 64 MiB piece, disk = 8 x 4 bytes x parameters + buffer.
+# (67329 each); memory = buffer + 3 x 4 bytes x parameters, disk = 8 x 4 bytes x parameters + the buffer twice (the
+# last checkpoint's rows and the next's).
 SMOKE_PARAMS = 2 * (67073 + 2 * 67329)
-SMOKE_MEMORY, SMOKE_DISK = 2 * 2000 * 36 + 12 * SMOKE_PARAMS + 2**26, 32 * SMOKE_PARAMS + 2 * 2000 * 36
+SMOKE_MEMORY, SMOKE_DISK = 2 * 2000 * 36 + 12 * SMOKE_PARAMS, 32 * SMOKE_PARAMS + 2 * 2 * 2000 * 36
 
 
 def test_dry_run_prints_each_processes_memory_and_disk(tmp_path):
@@ -485,11 +486,11 @@ def test_dry_run_prints_each_processes_memory_and_disk(tmp_path):
     assert "ddpgpp.py" in out[1] and not (tmp_path / "smoke__Pendulum-v1__ddpgpp__s1").exists()
 
 
-@pytest.mark.parametrize("mb, says", [
-    (100, "running 1 processes at once, not 2: each needs up to 0.07 GB of memory, 0.10 GB free"),  # 1 fits in 0.9
-    (200, None),  # both fit
-    (60, "a process of this grid needs 0.07 GB of memory at its peak, over 90 % of the 0.06 GB free: use fewer "
-         "--seeds-per-process, or -- --buffer-size N")])
+@pytest.mark.parametrize("mb, says", [  # (each process needs SMOKE_MEMORY, 5.0 MB)
+    (8, "running 1 processes at once, not 2: each needs up to 0.00 GB of memory, 0.01 GB free"),  # 1 fits in 0.9
+    (20, None),  # both fit
+    (5, "a process of this grid needs 0.00 GB of memory at its peak, over 90 % of the 0.01 GB free: use fewer "
+        "--seeds-per-process, or -- --buffer-size N")])
 def test_a_grid_runs_no_more_processes_at_once_than_fit(tmp_path, mb, says):
     """Two processes of the smoke grid's size (2 seeds each) at --jobs 2 on 4 CPUs, under a SLURM allocation of `mb`
     MB: the dry run says what the run would, gives each process the --threads of the number at once (4 alone, 2 each
@@ -497,11 +498,11 @@ def test_a_grid_runs_no_more_processes_at_once_than_fit(tmp_path, mb, says):
     result = run_sh("smoke", "--seeds", 4, "--seeds-per-process", 2, "--jobs", 2, "--dry-run", "--output-dir", tmp_path,
                     env={"SLURM_MEM_PER_NODE": str(mb), **cpus(tmp_path, 4)}, check=False)
     notes = [line for line in (result.stdout + result.stderr).splitlines() if line.startswith("run.sh: ")]
-    assert notes == ([] if says is None else [("run.sh: error: " if mb == 60 else "run.sh: ") + says]), notes
-    assert result.returncode == (1 if mb == 60 else 0)
+    assert notes == ([] if says is None else [("run.sh: error: " if mb == 5 else "run.sh: ") + says]), notes
+    assert result.returncode == (1 if mb == 5 else 0)
     threads = [shlex.split(line) for line in result.stdout.splitlines() if "ddpgpp.py" in line]
     assert len(threads) == 2  # printed all the same
-    assert {words[words.index("--threads") + 1] for words in threads} == {{100: "4", 200: "2", 60: "2"}[mb]}  # 4 CPUs
+    assert {words[words.index("--threads") + 1] for words in threads} == {{8: "4", 20: "2", 5: "2"}[mb]}  # 4 CPUs
 
 
 def test_slurm_mem_is_the_largest_tasks_need_and_a_lower_mem_is_refused(tmp_path):
@@ -575,10 +576,10 @@ HUGE = ["--steps", 10**13, "--", "--buffer-size", 10**13]
 @pytest.mark.parametrize("case", ["disk", "memory"])
 def test_a_dry_run_refuses_what_the_run_refuses_with_its_status(tmp_path, case):
     """What a run here refuses (its checkpoints over the free disk, a process over the free memory: here a SLURM
-    allocation of 60 MB), the dry run refuses too, in the same line and with status 1, after printing the grid;
+    allocation of 5 MB), the dry run refuses too, in the same line and with status 1, after printing the grid;
     neither touches the output folder."""
     args, env, refusal = {"disk": (HUGE, {}, "the grid's checkpoints need"),
-                          "memory": ([], {"SLURM_MEM_PER_NODE": "60"}, "a process of this grid needs")}[case]
+                          "memory": ([], {"SLURM_MEM_PER_NODE": "5"}, "a process of this grid needs")}[case]
     out = tmp_path / "runs"
     dry = run_sh("smoke", "--output-dir", out, "--dry-run", *args, env=env, check=False)
     real = run_sh("smoke", "--output-dir", out, *args, env=env, check=False)
@@ -644,7 +645,7 @@ def test_the_grid_is_sized_by_each_files_plan_alone(tmp_path):
 
 @pytest.mark.parametrize("source, says", [
     ("def plan(argv):\n    raise RuntimeError('no room')\n", "ddpgpp.py's plan(argv) failed: RuntimeError: no room"),
-    ("def main(argv=None):\n    pass\n", "ddpgpp.py has no plan(argv), the planning API run.sh sizes a grid with"),
+    ("def main(argv=None):\n    pass\n", "ddpgpp.py has no plan(argv), nor the parts run.sh sizes a grid with"),
     ("import nosuchpackage\n", "ddpgpp.py cannot be imported: ModuleNotFoundError: No module named 'nosuchpackage'"),
     (None, "ddpgpp.py: error: argument --hidden-size: invalid int value: 'wide'")])
 def test_any_failure_of_the_planner_is_one_line(tmp_path, source, says):

@@ -156,15 +156,15 @@ def recorded_run(module, tmp_path, name, *argv, monkeypatch):
         return out
 
     weights = {}
-    save = module.save_atomic
+    save = torch.save
 
-    def keep(obj, path):
+    def keep(obj, f):
         weights.setdefault(obj["seed"], obj)
-        save(obj, path)
+        save(obj, f)
 
     monkeypatch.setattr(module.ReplayBuffer, "sample", recording_sample)
     monkeypatch.setattr(module, "randn", recording_randn)
-    monkeypatch.setattr(module, "save_atomic", keep)
+    monkeypatch.setattr(module.torch, "save", keep)
     run_main(module, tmp_path, *GROUP, *argv, "--checkpoint-every", str(STARTS), name=name)
     monkeypatch.undo()
     return record, weights

@@ -1,5 +1,5 @@
-"""run.sh's grid planner: each process of a grid sized by its algorithm file's plan(argv), the planning API
-(README: Sizing a run), and what that allows here: how many processes may run at once, or what a run refuses.
+"""run.sh's grid planner: each process of a grid sized by its algorithm file's parts (plan below: the planning API,
+README: Sizing a run), and what that allows here: how many processes may run at once, or what a run refuses.
 
     python tools/plan.py OUTPUT_DIR JOBS 'PYTHON FILE.py FLAGS ...' ...     (one shell-quoted command per process)
 
@@ -15,6 +15,7 @@ from pathlib import Path
 
 import kit
 
+PARTS = ("parse_args", "make_env", "set_up_torch", "make_agent", "needs", "run_dirs", "free_memory")
 MARGIN = 9  # tenths: a grid may plan to take 90 % of the free memory and disk
 
 
@@ -31,16 +32,35 @@ def plan_all(lines):
                 warnings.simplefilter("ignore")  # (gymnasium sets its own filter on import)
         except Exception as error:  # noqa: BLE001
             raise SystemExit(f"{name} cannot be imported: {type(error).__name__}: {error}")
-        if not hasattr(modules[file], "plan"):
-            raise SystemExit(f"{name} has no plan(argv), the planning API run.sh sizes a grid with (README: "
-                             "Sizing a run): is it an older copy?")
+        module = modules[file]
+        if not hasattr(module, "plan") and not all(hasattr(module, part) for part in PARTS):
+            raise SystemExit(f"{name} has no plan(argv), nor the parts run.sh sizes a grid with ({', '.join(PARTS)}; "
+                             "README: Sizing a run): is it an older copy?")
         try:
-            plans.append(modules[file].plan(argv))
+            plans.append(module.plan(argv) if hasattr(module, "plan") else plan(module, argv))
         except SystemExit as error:
             raise SystemExit(error.code if isinstance(error.code, str) else f"{name}: bad flags in {line}")
         except Exception as error:  # noqa: BLE001
             raise SystemExit(f"{name}'s plan(argv) failed: {type(error).__name__}: {error}")
     return plans
+
+
+def plan(module, argv):
+    """What the run of `argv` (the file's flags) would need, by the file's own parts, with neither a folder made nor a
+    step taken: {"memory", "disk": its needs' peaks, "held": bytes its run folders' checkpoints hold now, "device":
+    "cpu" or "cuda", "free_memory": bytes it may allocate there now (-1: unreadable)}. A file may define its own
+    plan(argv) instead. Bad flags: SystemExit with the file's one-line error."""
+    import torch
+    args = module.parse_args(argv)
+    env, device = module.make_env(args.env), module.set_up_torch(args)
+    obs_dim, act_dim, space = env.observation_space.shape[0], env.action_space.shape[0], env.action_space
+    agent = module.make_agent(args, obs_dim, act_dim, space.low, space.high, [torch.Generator()] * args.num_seeds)
+    memory, disk = module.needs(args, agent, obs_dim, act_dim)
+    held = sum(f.stat().st_size for d in module.run_dirs(args, range(args.seed, args.seed + args.num_seeds))
+               for f in [*d.glob("buffer-*.npy"), d / "model.pt"] if f.is_file())
+    free = module.free_memory(device) if device.type == "cpu" or torch.cuda.is_available() else {}
+    return {"memory": memory, "disk": disk, "held": held, "device": device.type,
+            "free_memory": min(free.values(), default=-1)}
 
 
 def gb(n):

@@ -65,11 +65,13 @@ def probe(ckpt):
     """The first PROBE observations of the final evaluation's first episode (seeded seed + 100), run here with the
     policy, and its actions at them: {"obs", "actions"} as float32 arrays."""
     module = kit.load(ckpt["algo"])
-    env = module.make_env(ckpt["env"], ckpt["seed"] + 100)
+    env = module.make_env(ckpt["env"])
     space = env.action_space
     actor = module.Actor(ckpt["obs_dim"], ckpt["act_dim"], ckpt["hidden_size"], space.low, space.high,
                          [torch.Generator().manual_seed(0)])
-    module.put_slice(actor.named_parameters(), ckpt["actor"], 0)
+    with torch.no_grad():
+        for name, t in actor.named_parameters():
+            t[0] = ckpt["actor"][name]
     obs, observations, actions = env.reset(seed=ckpt["seed"] + 100)[0], [], []
     while len(observations) < PROBE:
         action = module.act(actor, obs[None])[0]
