@@ -12,19 +12,22 @@ not a whole trajectory of T steps then T updates. Appendix A's per-env settings 
 on HalfCheetah and Ant, learning rate 1e-4 on Humanoid) are run.sh's to apply, not these defaults.
 Every network has a leading seed axis: --num-seeds K trains K independent seeds in lockstep, one
 batched matmul per layer for all of them; no gradient, Adam state or statistic mixes between seeds.
-What it does to the process that runs it: it writes only into its run folders (--output-dir), and sets torch's CPU
-threads (--threads), denormals flushed to zero, SIGINT and SIGTERM handlers while it trains (put back after), torch's
-deterministic algorithms with --torch-deterministic, and MUJOCO_GL=egl where unset with --capture-video.
+What it does to the process that runs it: it writes only into its run folders (--output-dir), and sets
+OMP_WAIT_POLICY=PASSIVE where unset (on import, before torch starts), torch's CPU threads (--threads), denormals
+flushed to zero, SIGINT and SIGTERM handlers while it trains (put back after), torch's deterministic algorithms with
+--torch-deterministic, and MUJOCO_GL=egl where unset with --capture-video.
 """
 import copy
 import math
+import os
 from collections import namedtuple
 from dataclasses import dataclass, field
 
-import gymnasium as gym
-import numpy as np
-import torch
-import torch.nn as nn
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts its threads: idle ones sleep, not spin
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
 
 ALGO = "td3"
 
@@ -354,7 +357,7 @@ def main(argv=None):
 # Plumbing: flags, run folders (logs, checkpoints, resume), sizing, --eval-only and video; none of it the algorithm.
 # =============================================================================================
 import argparse, contextlib, dataclasses, hashlib, importlib.metadata, importlib.util  # noqa: E401, E402
-import json, os, platform, re, shutil, signal, sys, time  # noqa: E401, E402 (the algorithm above needs none of them)
+import json, platform, re, shutil, signal, sys, time  # noqa: E401, E402 (the algorithm above needs none of them)
 from pathlib import Path  # noqa: E402
 
 COLUMNS = ["step", "time", "sps", "train_return", "train_length", "train_episodes", "eval_return", "eval_std",
@@ -372,10 +375,11 @@ START, HELD = int(time.time()), []  # the start, in default run names; the run f
 class Flags(Args):  # every flag: the algorithm's (Args), then the plumbing's; parse_args gives them as one object
     log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
     device: str = flag("auto", "auto, cpu, cuda or cuda:N")
-    threads: int = flag(1, "torch CPU threads (0: torch's default, one per core, which two runs at once oversubscribe)",
+    threads: int = flag(0, "torch CPU threads (0: one per core it may use, idle ones asleep; run.sh: each its share)",
                         "[0, 1024]")
     check_resources: bool = flag(True, "refuse a run needing over 0.9 of free memory or disk; hold its buffer at once")
-    torch_deterministic: bool = flag(False, "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
+    torch_deterministic: bool = flag(False,
+                                     "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
     output_dir: str = flag("runs", "folder that holds the run folders")
     run_name: str = flag("", "name of each run folder, {seed} filled in (default: env__algo__{seed}__time)")
     exp_name: str = flag("", "experiment this run belongs to, for grouping in plots (default: the algorithm)")
@@ -383,7 +387,8 @@ class Flags(Args):  # every flag: the algorithm's (Args), then the plumbing's; p
     checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: only at the end)", "[0, inf)")
     save_buffer: bool = flag(True, "keep the replay buffer's rows with each checkpoint (buffer-STEP.npy)")
     resume: str = flag("", "continue the run of this model.pt ({seed} in the path: each seed's), appending to its logs")
-    stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)", "[0, --total-timesteps]")
+    stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)",
+                                "[0, --total-timesteps]")
     checkpoint: str = flag("", "model.pt to load for --eval-only")
     eval_only: bool = flag(False, "evaluate --checkpoint and exit")
     capture_video: bool = flag(False, "write a GIF of one evaluation episode at the end (MuJoCo needs EGL or OSMesa)")
@@ -406,34 +411,40 @@ def parse_args(argv=None):
     for f in dataclasses.fields(Flags):
         names, domain = ["--" + f.name.replace("_", "-")] + ["--env-id"] * (f.name == "env"), f.metadata["domain"]
         kind = {"action": argparse.BooleanOptionalAction} if f.type is bool else {"type": f.type}
-        parser.add_argument(*names, **kind, default=f.default, help=f.metadata["help"] + f" (in {domain})" * bool(domain))
+        help = f.metadata["help"] + f" (in {domain})" * bool(domain)
+        parser.add_argument(*names, **kind, default=f.default, help=help)
     a = Flags(**vars(parser.parse_args(argv)))
     a.seed_given = parser.parse_args(argv, argparse.Namespace(seed=None)).seed is not None  # (for --eval-only)
     a.exp_name = a.exp_name or ALGO
     for f in (f for f in dataclasses.fields(Flags) if f.metadata["domain"]):
         value, domain = getattr(a, f.name), f.metadata["domain"]
         lo, hi = (float(getattr(a, e[2:].replace("-", "_")) if e[:2] == "--" else e) for e in domain[1:-1].split(", "))
-        if not ((lo < value if domain[0] == "(" else lo <= value) and (value < hi if domain[-1] == ")" else value <= hi)):
-            fail(f"--{f.name.replace('_', '-')} must be in {domain}, got {value!r}")  # (nan lies in none)
+        if not ((lo < value if domain[0] == "(" else lo <= value)  # (nan lies in none)
+                and (value < hi if domain[-1] == ")" else value <= hi)):
+            fail(f"--{f.name.replace('_', '-')} must be in {domain}, got {value!r}")
     seeds, cuda, count = range(a.seed, a.seed + a.num_seeds), torch.cuda.is_available(), torch.cuda.device_count()
     reads = [a.checkpoint] if a.eval_only else [a.resume.replace("{seed}", str(s)) for s in seeds] if a.resume else []
     for bad, message in [  # the flags cannot work together when ...
-        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device), f"--device must be auto, cpu, cuda or cuda:N: {a.device!r}"),
+        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device),
+         f"--device must be auto, cpu, cuda or cuda:N, got {a.device!r}"),
         (seeds[-1] + 99 + a.eval_episodes >= 2**32, f"--seed {a.seed}: the seeds it derives (up to seed + num-seeds + "
                                                     "100 + eval-episodes) must stay below 2^32, numpy's limit"),
-        ("/" in a.run_name or a.run_name in (".", ".."), f"--run-name must be a folder name, without /: {a.run_name!r}"),
+        ("/" in a.run_name or a.run_name in (".", ".."),
+         f"--run-name must be a folder name, without /, got {a.run_name!r}"),
         (a.eval_only and not a.checkpoint, "--eval-only needs --checkpoint PATH"),
         (a.checkpoint and not a.eval_only, "--checkpoint is read by --eval-only; to continue a run, use --resume PATH"),
         (a.eval_only and bool(a.resume), "--eval-only and --resume cannot be combined"),
         (a.eval_only and a.num_seeds > 1, "--eval-only evaluates one checkpoint: use --num-seeds 1"),
-        (a.num_seeds > 1 and a.resume and "{seed}" not in a.resume, "--resume of several seeds needs {seed} in its path"),
+        (a.num_seeds > 1 and a.resume and "{seed}" not in a.resume,
+         "--resume of several seeds needs {seed} in its path"),
         (a.device.startswith("cuda") and not cuda, f"--device {a.device} but CUDA is not available"),
         (a.device[:5] == "cuda:" and cuda and int(a.device[5:]) >= count, f"--device {a.device}: {count} CUDA devices"),
         *[(not Path(p).is_file(), f"checkpoint {p} {'is not a file' if Path(p).exists() else 'does not exist'}")
           for p in reads],
-        *[(wanted and not importlib.util.find_spec(package), f"{name} needs the {package} package: pip install {package}")
-          for wanted, name, package in ((a.tensorboard, "--tensorboard", "tensorboard"), (a.track, "--track", "wandb"),
-                                        (a.capture_video, "--capture-video", "imageio"))]]:
+        *[(wanted and not importlib.util.find_spec(package),
+           f"{name} needs the {package} package: pip install {package}") for wanted, name, package in (
+              (a.tensorboard, "--tensorboard", "tensorboard"), (a.track, "--track", "wandb"),
+              (a.capture_video, "--capture-video", "imageio"))]]:
         if bad:
             fail(message)
     return a
@@ -448,7 +459,8 @@ def fail(message):
 def set_up_torch(args):
     """The device; torch's threads, --torch-deterministic, and denormals flushed (Adam's moments of dead ReLU units
     decay into them, slow on CPUs)."""
-    torch.set_num_threads(args.threads or torch.get_num_threads())
+    if args.threads > 0:  # (0: torch's default)
+        torch.set_num_threads(args.threads)
     if args.torch_deterministic:  # (imports torch's compiler stack, about 3 s, so only when asked)
         torch.use_deterministic_algorithms(True)
     torch.set_flush_denormal(True)
@@ -490,7 +502,8 @@ class Run:
             if not args.resume and any((folder / name).exists() for name in ("config.json", "metrics.csv", "model.pt")):
                 fail(f"{folder} already holds a run: pass a new --run-name, or --resume {folder / 'model.pt'}")
             if not there.is_dir() or not os.access(there, os.W_OK):
-                fail(f"cannot make the run folder {folder}: {there} is {'not writable' if there.is_dir() else 'a file'}")
+                fail(f"cannot {'write' if there.is_dir() else 'make'} the run folder {folder}: {there} is "
+                     + ("not writable" if there.is_dir() else "a file"))
         paths = [Path(args.resume.replace("{seed}", str(seed))) for seed in seeds] if args.resume else []
         self.loaded = [load_checkpoint(path, args, obs_dim, act_dim, seed) for path, seed in zip(paths, seeds)]
         if len({c["step"] for c in self.loaded}) > 1:
@@ -521,10 +534,11 @@ class Run:
             for folder, seed in zip(self.dirs, self.seeds):
                 folder.mkdir(parents=True, exist_ok=True)
                 hold([folder])
-                old = json.loads((folder / "config.json").read_text()) if self.step is not None else None
+                resumed = self.step is not None and (folder / "metrics.csv").exists()
+                old = json.loads((folder / "config.json").read_text()) if resumed else None
                 config = run_config(self.args, self.device, seed)  # (a resume's added to the run's)
                 config = config if old is None else {**old, "resumes": [*old.get("resumes", []), config]}
-                rows = (folder / "metrics.csv").read_text().splitlines(True)[1:] if self.step is not None else []
+                rows = (folder / "metrics.csv").read_text().splitlines(True)[1:] if resumed else []
                 keep = [row for row in rows if row.endswith("\n") and len(row.split(",")) == len(COLUMNS)
                         and int(row.split(",")[0]) <= self.step]  # (whole rows up to the checkpoint's step)
                 write_atomic(folder / "metrics.csv", "".join([",".join(COLUMNS) + "\n", *keep]).encode())
@@ -679,9 +693,10 @@ class Run:
     def finish(self, step, actor):
         """The end in one line (exit status 1 if a signal stopped it or a seed ended), the video if asked."""
         folders, args = ", ".join(map(str, self.dirs)), self.args
-        if self.signal or self.ended:
-            fail(f"stopped by {self.signal} at step {step}; logs in {folders}; {self.kept()}" if self.signal else
-                 "; ".join(self.ended.values()))
+        if self.signal:  # (exit status 1, a line that is no error)
+            raise SystemExit(f"stopped by {self.signal} at step {step}; logs in {folders}; {self.kept()}")
+        if self.ended:
+            fail("; ".join(self.ended.values()))
         if args.capture_video and step == args.total_timesteps:
             record_video(actor, args.env, self.seeds, self.dirs)
         print(f"{'done' if step == args.total_timesteps else 'stopped (--stop-after-step)'} at step {step}: eval "
@@ -802,7 +817,8 @@ def run_config(args, device, seed):
     return {"algo": ALGO, "args": {**dataclasses.asdict(args), "seed": seed, "group": [args.seed, args.num_seeds]},
             "argv": sys.argv, "device": str(device), "threads": torch.get_num_threads(), "cpu": cpu_kind(),
             "file_sha256": hashlib.sha256(source.read_bytes()).hexdigest(), "git_commit": ref or None,
-            "python": sys.version.split()[0], **{p: installed.get(p) for p in ("torch", "gymnasium", "mujoco", "numpy")},
+            "python": sys.version.split()[0],
+            **{p: installed.get(p) for p in ("torch", "gymnasium", "mujoco", "numpy")},
             "started": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
@@ -826,7 +842,8 @@ def free_memory(device):
     def read(path, key=""):  # the number after `key` in a file, or None
         match = re.search(f"^{key}\\s*(\\d+)\\s", path.read_text() + " ", re.M) if path.is_file() else None
         return int(match[1]) if match else None
-    own = re.findall(r"^0::/(.*)$", (PROC / "self/cgroup").read_text() if (PROC / "self/cgroup").is_file() else "", re.M)
+    cgroups = (PROC / "self/cgroup").read_text() if (PROC / "self/cgroup").is_file() else ""
+    own = re.findall(r"^0::/(.*)$", cgroups, re.M)
     free = {"host": 1024 * read(PROC / "meminfo", "MemAvailable:")} if read(PROC / "meminfo", "MemAvailable:") else {}
     for folder in (CGROUP / up for up in ([Path(own[0]), *Path(own[0]).parents] if own else [])):
         if read(folder / "memory.max") is not None and read(folder / "memory.current") is not None:

@@ -274,7 +274,7 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         "ddpgpp.py", '"discount factor", "[0, 1)")', '"discount factor", "[0, 1]")',
         [CLI + "test_a_value_past_a_meaningful_end_is_refused[ddpgpp-gamma-1]"]),
     "td3-help-without-domains": (
-        "td3.py", 'help=f.metadata["help"] + f" (in {domain})" * bool(domain))', 'help=f.metadata["help"])',
+        "td3.py", 'help = f.metadata["help"] + f" (in {domain})" * bool(domain)', 'help = f.metadata["help"]',
         [CLI + "test_help_lists_every_flag_with_its_help_default_and_domain[td3]"]),
 }
 

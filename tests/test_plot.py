@@ -636,7 +636,8 @@ def test_two_runs_that_differ_in_a_flag_are_two_methods_whatever_their_folders_a
     named a and b, not as run.sh names them) are two methods, ddpgpp and ddpgpp propensity, not one ddpgpp (n=2)."""
     runs = tmp_path / "runs"
     for name, flags in (("a", ()), ("b", ("--propensity",))):
-        write_made(runs, name, made("ddpgpp", "--env", "Pendulum-v1", "--total-timesteps", "1000", *flags))
+        write_made(runs, name, made("ddpgpp", "--env", "Pendulum-v1", "--total-timesteps", "1000", "--learning-starts",
+                                    "100", *flags))
     assert labels_of(runs) == {"a": "ddpgpp", "b": "ddpgpp propensity"}
     plot("--runs", runs, "--out", tmp_path / "results", block=NEITHER)
     md = (tmp_path / "results" / "ddpgpp.md").read_text()
@@ -649,7 +650,7 @@ def test_a_numeric_flag_makes_its_own_method_written_as_run_sh_writes_it(tmp_pat
     same flags in another order the same method (the first run's label); a flag at the file's default names
     nothing. A config without a flag, with a flag the file no longer has, or of a file that is not there: no crash."""
     runs = tmp_path / "runs"
-    pendulum = ("--env", "Pendulum-v1", "--total-timesteps", "1000")
+    pendulum = ("--env", "Pendulum-v1", "--total-timesteps", "1000", "--learning-starts", "100")
     for name, flags in (("a", ()), ("b", ("--learning-rate", "1e-3")), ("c", ("--learning-rate=0.001",)),
                         ("d", ("--batch-size", "256", "--learning-rate", "1e-4")),
                         ("e", ("--learning-rate", "1e-4", "--batch-size=256")), ("f", ("--policy-noise", "0.0")),

@@ -80,12 +80,12 @@ def test_the_free_memory_is_the_lowest_of_the_host_and_every_cgroup_limit_above_
     monkeypatch.delenv("SLURM_MEM_PER_CPU")
     # A 1.44 GB buffer (40M rows of 36 bytes): over 0.9 of the cgroup's 1.5 GB, refused in one line, nothing made
     argv = [*FAST, "--total-timesteps", "40000000", "--buffer-size", "40000000", "--output-dir", str(tmp_path / "runs"),
-            "--run-name", "r"]
+            "--run-name", "r", "--stop-after-step", "350"]  # (a check that lets it through: 350 steps, not 40M)
     message = error_of(td3, argv)
     assert "\n" not in message and "the run needs 1.44 GB of memory at its peak" in message, message
     assert "cgroup 1.50 GB" in message and "host 8.19 GB" in message and "--num-seeds" in message, message
     assert not (tmp_path / "runs").exists()
-    td3.main([*argv, "--no-check-resources", "--stop-after-step", "350"])
+    td3.main([*argv, "--no-check-resources"])
     assert int(rows(tmp_path / "runs" / "r" / "metrics.csv")[-1]["step"]) == 350
 
 

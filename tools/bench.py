@@ -25,6 +25,7 @@ from pathlib import Path
 import kit
 
 kit.require()
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the files set it, before torch starts its threads
 import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
