@@ -65,8 +65,9 @@ def cpu_of(kit):
 
 # Each configuration alone straight through and as a group of 3 stopped and resumed; KIT_DIGITS=all: all four cases of
 # each (alone and grouped, straight and resumed), as the fixture holds them
-CASES = [(config, seeds, stop) for config in CONFIGS for seeds, stop in (
-    ((1, False), (1, True), (3, False), (3, True)) if os.environ.get("KIT_DIGITS") == "all" else ((1, False), (3, True)))]
+ALL = os.environ.get("KIT_DIGITS") == "all"
+CASES = [(config, seeds, stop) for config in CONFIGS
+         for seeds, stop in (((1, False), (1, True), (3, False), (3, True)) if ALL else ((1, False), (3, True)))]
 
 
 @pytest.mark.slow

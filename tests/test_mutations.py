@@ -175,7 +175,8 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         [RES + "test_stop_and_resume_equals_an_uninterrupted_run[ddpgpp]",
          RES + "test_resume_restores_exactly_what_was_saved"]),
     "ddpg-no-refill": (
-        "ddpg.py", "update_after = args.learning_starts + start_step - buffer.added", "update_after = args.learning_starts",
+        "ddpg.py", "update_after = args.learning_starts + start_step - buffer.added",
+        "update_after = args.learning_starts",
         [RES + "test_resume_without_a_buffer_refills_it_before_the_next_update"]),
     "td3-no-lock": (
         "td3.py", "fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)", "f.seek(0)",

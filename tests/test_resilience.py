@@ -233,8 +233,9 @@ def test_a_kill_during_a_checkpoint_leaves_a_checkpoint_that_resumes_exactly(td3
 
     def replace(src, dst):
         name = os.path.basename(dst)
-        at = {"buffer-half-written": name == "buffer-800.npy", "model-half-written": name == "model.pt.new" and len(models) == 1,
-              "model-written": name == "model.pt" and len(models) == 1}.get(where)  # (models: the renames before)
+        at = {"buffer-half-written": name == "buffer-800.npy",  # (models: the renames into model.pt before)
+              "model-half-written": name == "model.pt.new" and len(models) == 1,
+              "model-written": name == "model.pt" and len(models) == 1}.get(where)
         if at:
             if where.endswith("half-written"):
                 os.truncate(src, os.path.getsize(src) // 2)
