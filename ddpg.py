@@ -364,7 +364,7 @@ START, HELD = int(time.time()), []  # the start, in default run names; the run f
 class Flags(Args):  # every flag: the algorithm's (Args), then the plumbing's; parse_args gives them as one object
     log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
     device: str = flag("auto", "auto, cpu, cuda or cuda:N")
-    threads: int = flag(0, "torch CPU threads (0: one per core it may use, idle ones asleep; run.sh: each its share)",
+    threads: int = flag(0, "torch CPU threads (0: one a seed, at most one a core it may use; idle threads sleep)",
                         "[0, 1024]")
     check_resources: bool = flag(True, "refuse a run needing over 0.9 of free memory or disk; hold its buffer at once")
     torch_deterministic: bool = flag(False,
@@ -448,8 +448,8 @@ def fail(message):
 def set_up_torch(args):
     """The device; torch's threads, --torch-deterministic, and denormals flushed (Adam's moments of dead ReLU units
     decay into them, slow on CPUs)."""
-    if args.threads > 0:  # (0: torch's default)
-        torch.set_num_threads(args.threads)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()  # it may use
+    torch.set_num_threads(args.threads or min(args.num_seeds, cores))  # (docs/speed.md: one seed gains nothing)
     if args.torch_deterministic:  # (imports torch's compiler stack, about 3 s, so only when asked)
         torch.use_deterministic_algorithms(True)
     torch.set_flush_denormal(True)
