@@ -196,7 +196,7 @@ class ReplayBuffer:
 def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=4):
     """For each seed, a logistic classifier P(z=1 | u) = sigmoid(w.u + b) tells the minibatch's buffer actions
     (z = 1) from the actor's actions at the same states (z = 0), fit by `steps` Newton steps from w = 0 on the mean
-    log-loss + l2 |w|^2 (b not penalised). Then, at each buffer action,
+    log-loss + l2 |w|^2 + 1e-6 b^2 / 2 (b all but free). Then, at each buffer action,
         beta = P(z=0 | u) / P(z=1 | u) = exp(-(w.u + b)),   beta~ = (beta - min beta) / (max beta - min beta)
     over the seed's batch (beta~ = 1 where all are equal). Actions (seeds, n, dim); returns beta~ (seeds, n), the
     classifier's accuracy and the mean raw beta (seeds,), all without gradient."""
@@ -206,11 +206,12 @@ def propensity_weights(buffer_actions, policy_actions, l2=0.005, steps=4):
     z = torch.cat([u.new_ones(n, 1), u.new_zeros(n, 1)])  # (2n, 1): 1 buffer, 0 actor
     penalty = torch.cat([u.new_full((dim, 1), 2 * l2), u.new_full((1, 1), 1e-6)])  # d/dw of l2 |w|^2 (b: ~0)
     w = u.new_zeros(len(u), dim + 1, 1)  # (seeds, dim + 1, 1)
-    for _ in range(steps):  # Newton (IRLS): w <- w - H^-1 g, H symmetric positive definite
+    for _ in range(steps):  # Newton (IRLS): w <- w - H^-1 g, H >= diag(penalty) > 0 (positive definite)
         p = torch.sigmoid(features @ w)  # P(z=1 | u): (seeds, 2n, 1)
         grad = features.mT @ (p - z) / (2 * n) + penalty * w
         hess = features.mT @ (p * (1 - p) * features) / (2 * n) + torch.diag(penalty[:, 0])
-        w = w - torch.cholesky_solve(grad, torch.linalg.cholesky_ex(hess).L)
+        factor, failed = torch.linalg.cholesky_ex(hess)  # (failed: where rounding made H not positive definite)
+        w = torch.where(failed[:, None, None] == 0, w - torch.cholesky_solve(grad, factor), w)  # there w stays
     logit = (features @ w)[..., 0]  # w.u + b: (seeds, 2n)
     accuracy = ((logit > 0) == (z[:, 0] > 0)).float().mean(-1)
     logit = logit[..., :n]  # at the buffer actions

@@ -145,6 +145,24 @@ def test_degenerate_actions_give_finite_weights(ddpgpp, case):
         assert float(accuracy) == 1
 
 
+def test_a_hessian_whose_factor_fails_leaves_that_seeds_classifier_where_it_was(ddpgpp, monkeypatch):
+    """Where rounding made a seed's Hessian not positive definite (torch.linalg.cholesky_ex's info > 0, faked here for
+    seed 1 at every step), that seed's weights stay where they were (w = 0: chance accuracy, beta~ = 1), not a
+    partial factor's garbage; seed 0 fits as it does alone."""
+    g = torch.Generator().manual_seed(0)
+    buffer, policy = torch.randn(2, N, DIM, generator=g), torch.randn(2, N, DIM, generator=g) + 1.0
+    alone = ddpgpp.propensity_weights(buffer[:1], policy[:1])
+    real = torch.linalg.cholesky_ex
+
+    def failing_for_seed_1(hess):
+        factor, info = real(hess)
+        return factor, info + torch.tensor([0, 1])
+    monkeypatch.setattr(torch.linalg, "cholesky_ex", failing_for_seed_1)
+    beta, accuracy, _ = ddpgpp.propensity_weights(buffer, policy)
+    assert torch.equal(beta[1], torch.ones(N)) and float(accuracy[1]) == 0.5
+    assert torch.allclose(beta[0], alone[0][0], atol=1e-5) and float(accuracy[0]) == float(alone[1][0]) > 0.6
+
+
 class OpRecorder(TorchFunctionMode):
     """The names of the torch functions and Tensor methods called inside the block."""
 
