@@ -510,7 +510,7 @@ class Run:
             fail("the checkpoints are at different steps (" + ", ".join(f"seed {s}: {c['step']}" for s, c in zip(
                 seeds, self.loaded)) + "): resume them in groups of one step each")
         for path, c in zip(paths, self.loaded):
-            self.step, b = c["step"], c["buffer"] or {"capacity": self.capacity, "added": 0, "file": path.name}
+            self.step, b = c["step"], c["buffer"] or {"capacity": self.capacity, "added": 0, "file": None}
             for bad, message in [
                 (args.total_timesteps < self.step, f"--total-timesteps ({args.total_timesteps}) is below the "
                                                    f"checkpoint's step ({self.step})"),
@@ -519,7 +519,8 @@ class Run:
                 (b["capacity"] != self.capacity and b["added"] > min(b["capacity"], self.capacity),
                  f"checkpoint {path} holds a replay buffer of {b['capacity']} rows that this run's {self.capacity} "
                  f"would reorder: resume with its --buffer-size, {c['args']['buffer_size']}"),
-                (not (path.parent / b["file"]).is_file(), f"checkpoint {path} names the buffer {b['file']}: missing")]:
+                (b["file"] and not (path.parent / b["file"]).is_file(),  # (no buffer saved: no file to find)
+                 f"checkpoint {path} names the buffer {b['file']}: missing")]:
                 if bad:
                     fail(message)
         if args.total_timesteps == self.step:
@@ -604,14 +605,16 @@ class Run:
                     os.truncate(folder / "metrics.csv", size)  # (the row cut back off: whole rows only)
                 fail(f"cannot write {folder / 'metrics.csv'} ({error.strerror}) at step {step}: the run stops; "
                      + self.kept())
-            for key, value in ((key, v) for key, v in row.items() if math.isfinite(v)):
-                for writer in self.writers[k:k + 1]:
+            scalars = {key: v for key, v in row.items() if math.isfinite(v)}
+            for writer in self.writers[k:k + 1]:
+                for key, value in scalars.items():
                     writer.add_scalar(key, value, step)
             for tracker in self.trackers[k:k + 1]:
-                tracker.log({key: v for key, v in row.items() if math.isfinite(v)}, step=step)
+                tracker.log(scalars, step=step)
             bad = [key for key in ("critic_loss", "actor_loss", "q_mean") if not math.isfinite(row.get(key, 0))]
             if bad:
-                alive[k] = self.end(k, f"non-finite {bad[0]} {steps}")
+                self.end(k, f"non-finite {bad[0]} {steps}")
+                alive[k] = False
         on = np.flatnonzero(alive)
         print(f"{step}/{self.args.total_timesteps} | {sps:.0f} SPS" + f" x {len(on)} seeds" * (len(self.seeds) > 1)
               + f" | ETA {(self.args.total_timesteps - step) / max(sps, 1e-9) / 60:.0f} min"
@@ -623,13 +626,12 @@ class Run:
         return alive
 
     def end(self, k, message):
-        """Seed k stops training (returns False); its logs and last good checkpoint stay, its error.txt says why."""
+        """Seed k stops training; its logs and last good checkpoint stay, its error.txt says why."""
         path = self.dirs[k] / "model.pt"
         self.ended[k] = (f"seed {self.seeds[k]}: {message}; logs kept in {self.dirs[k]}, last good checkpoint "
                          f"{path if path.exists() else '(none)'} left as it was")
         (self.dirs[k] / "error.txt").write_text(self.ended[k] + "\n")
         print(self.ended[k], flush=True)
-        return False
 
     def save(self, step, updates, agent, buffer, rngs, envs, episode_ended, alive):
         """Each training seed's buffer-STEP.npy and model.pt written aside, then all renamed into place: a failed write
@@ -688,7 +690,8 @@ class Run:
         if not all(ckpt["episode_boundary"] for ckpt in self.loaded):
             print("the checkpoint fell mid-episode: the resumed run starts a new episode")
         print(f"resumed {', '.join(map(str, self.dirs))} at step {self.step}")
-        return self.step, self.loaded[0]["updates"]
+        updates, self.loaded = self.loaded[0]["updates"], []  # (no longer needed)
+        return self.step, updates
 
     def finish(self, step, actor):
         """The end in one line (exit status 1 if a signal stopped it or a seed ended), the video if asked."""
@@ -844,11 +847,12 @@ def free_memory(device):
         return int(match[1]) if match else None
     cgroups = (PROC / "self/cgroup").read_text() if (PROC / "self/cgroup").is_file() else ""
     own = re.findall(r"^0::/(.*)$", cgroups, re.M)
-    free = {"host": 1024 * read(PROC / "meminfo", "MemAvailable:")} if read(PROC / "meminfo", "MemAvailable:") else {}
+    kb = read(PROC / "meminfo", "MemAvailable:")
+    free = {} if kb is None else {"host": 1024 * kb}
     for folder in (CGROUP / up for up in ([Path(own[0]), *Path(own[0]).parents] if own else [])):
-        if read(folder / "memory.max") is not None and read(folder / "memory.current") is not None:
-            spare = read(folder / "memory.max") - read(folder / "memory.current") + (
-                read(folder / "memory.stat", "inactive_file") or 0)
+        limit, usage = read(folder / "memory.max"), read(folder / "memory.current")
+        if limit is not None and usage is not None:
+            spare = limit - usage + (read(folder / "memory.stat", "inactive_file") or 0)
             free["cgroup"] = min(free.get("cgroup", spare), spare)
     env = os.environ
     slurm = int(env.get("SLURM_MEM_PER_NODE", 0)) or int(env.get("SLURM_MEM_PER_CPU", 0)) * int(env.get(
