@@ -325,6 +325,14 @@ def test_the_committed_pages_are_what_plot_writes_from_the_committed_runs(tmp_pa
         assert (tmp_path / page.name).read_text() == page.read_text(), page.name
 
 
+def test_the_tests_pin_the_versions_that_wrote_the_committed_pages():
+    """tests/requirements.txt pins the scipy and numpy that each committed page names, so that where the tests are
+    installed as the README says (CI), the byte-for-byte check above runs and does not skip."""
+    pins = dict(re.findall(r"^([a-z-]+)==(\S+)$", (ROOT / "tests" / "requirements.txt").read_text(), re.M))
+    pages = sorted(p for p in (ROOT / "results").glob("*.md") if not p.name.endswith("-notes.md"))
+    assert pages and all(f"scipy {pins['scipy']}, numpy {pins['numpy']}" in page.read_text() for page in pages)
+
+
 def test_cleanrls_td3_stands_beside_the_training_return_of_its_budget_only(two_budgets):
     """CleanRL's published TD3 training return: a column beside td3's in the training-return table of the rows of
     its budget (here the fixture's 2000 steps stand for its 1M), in no table of another budget, in no eval table."""

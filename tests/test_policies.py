@@ -7,6 +7,7 @@ import importlib.metadata
 import json
 import math
 import re
+import sys
 
 import numpy as np
 import pytest
@@ -14,6 +15,9 @@ import torch
 
 from algo_helpers import generators
 from conftest import ROOT, load
+
+sys.path.insert(0, str(ROOT / "tools"))
+import portable  # noqa: E402  (tools/portable.py: the portable mode)
 
 POLICIES, RUNS = ROOT / "results" / "policies", ROOT / "results" / "runs"
 COMMITTED = sorted(path.stem for path in POLICIES.glob("*.pt") if (RUNS / path.stem / "metrics.csv").is_file())
@@ -86,20 +90,21 @@ def test_a_committed_policy_computes_its_probes_actions_on_any_cpu(name):
 
 
 @pytest.mark.parametrize("name", [name if name in FIRST_SEEDS else pytest.param(name, marks=pytest.mark.slow)
-                                  for name in COMMITTED])
+                                  for name in COMMITTED if load_policy(name)["cpu"]])
 def test_a_committed_policy_evaluates_as_its_run_did_on_its_cpu_kind(name):
     """On the kind of CPU that made the run's final evaluation (policy["cpu"], from its checkpoint; the same make,
     model and torch instruction set, and the same torch, gymnasium, mujoco and numpy as the run's last segment),
     --eval-only at one thread gives the logged final eval return to the digit (metrics.csv's 6 significant ones).
     Elsewhere MuJoCo amplifies another CPU's float rounding over 1000 steps (-8.3 % to +1.4 % measured on committed
-    policies): skipped, the probe test above holds there."""
+    policies): skipped (an expected skip of .ci/run), the portable check below holds there. (Policies whose run
+    recorded no CPU kind have only that check.)"""
     policy, config = load_policy(name), config_of(name)
     module, segment = load(policy["algo"]), [config, *config.get("resumes", [])][-1]
     here = {"cpu": module.cpu_kind(), **{key: importlib.metadata.version(key)
                                          for key in ("torch", "gymnasium", "mujoco", "numpy")}}
     made = {"cpu": policy["cpu"], **{key: segment[key] for key in ("torch", "gymnasium", "mujoco", "numpy")}}
     if made != here:
-        pytest.skip(f"made on {made}, here {here}" if policy["cpu"] else "the run did not record its CPU's kind")
+        pytest.skip(f"made on another CPU kind or stack: {made}, here {here}")
     last = list(csv.DictReader(open(RUNS / name / "metrics.csv")))[-1]
     assert f"{evaluate(name, policy)['eval_return']:.6g}" == last["eval_return"]
 
@@ -112,3 +117,22 @@ def test_evaluating_a_committed_policy_twice_gives_the_same_result(algo):
     first, second = (evaluate(name, load_policy(name), episodes=2) for _ in range(2))
     assert first.keys() == second.keys() and all(math.isnan(first[key]) and math.isnan(second[key])
                                                  or first[key] == second[key] for key in first)
+
+
+def test_every_committed_policy_evaluates_to_its_portable_return_on_any_cpu():
+    """In the portable mode (tools/portable.py: MKL's compatible branch, torch's scalar kernels, one thread) each
+    committed policy's first evaluation episode returns, to the last bit, what `run.sh publish` recorded in
+    results/policies/portable.json, on this CPU whatever its kind: a policy, MuJoCo, gymnasium or torch that moved
+    fails here. Where this kind is neither the one that recorded a return nor one listed as reproducing them all, a
+    difference is the mode failing to be portable: an expected failure (xfail) that names the kinds, once each."""
+    book = json.loads((POLICIES / "portable.json").read_text())
+    assert book["mode"] == portable.MODE and sorted(book["policies"]) == COMMITTED  # (a new policy is covered)
+    found = portable.portable_returns([POLICIES / f"{name}.pt" for name in COMMITTED])
+    differ = {name: (entry["return"], found["returns"][name]) for name, entry in book["policies"].items()
+              if found["returns"][name] != entry["return"]}
+    mine = [name for name in differ if found["cpu"] in (book["policies"][name]["cpu"], *book["reproduced_on"])]
+    assert not mine, f"on {found['cpu']}, a kind that reproduced them: {mine[0]} recorded, got {differ[mine[0]]}"
+    if differ:
+        kinds = sorted({book["policies"][name]["cpu"] for name in differ})
+        pytest.xfail(f"the portable mode does not reproduce here ({found['cpu']}) {len(differ)} of {len(COMMITTED)} "
+                     f"returns recorded on {kinds}: e.g. {next(iter(differ))} {next(iter(differ.values()))}")

@@ -5,7 +5,9 @@ repository (RESULTS_DIR's parent): the run's own folder as RESULTS_DIR/runs, the
 the record means the same on any machine. RESULTS_DIR/policies/<run>.pt gets its final policy: what --eval-only needs
 (the actor and its metadata; no buffer, critics or optimizer state), small enough to commit, with the kind of CPU that
 made its final evaluation ("cpu") and a probe: the first PROBE observations of that evaluation's first episode, run
-here, and the actions the policy takes at them, which any CPU reproduces to float tolerance."""
+here, and the actions the policy takes at them, which any CPU reproduces to float tolerance; RESULTS_DIR/policies/
+portable.json gets the return of its first evaluation episode in the portable mode (tools/portable.py), which every
+CPU kind computes to the digit."""
 import json
 import os
 import re
@@ -14,6 +16,7 @@ import sys
 from pathlib import Path
 
 import kit
+import portable
 
 kit.require()
 import numpy as np  # noqa: E402
@@ -99,8 +102,9 @@ def publish(run, results):
     (results / "policies").mkdir(exist_ok=True)
     policy = results / "policies" / f"{run.name}.pt"
     torch.save({**{k: ckpt[k] for k in KEEP}, "cpu": ckpt.get("cpu"), "probe": probe(ckpt)}, policy)
+    found = portable.record([policy], results)["returns"][policy.stem]
     print(f"{policy}: {ckpt['algo']}, {ckpt['env']}, seed {ckpt['seed']}, step {ckpt['step']}; "
-          f"{results / 'runs' / run.name}")
+          f"{results / 'runs' / run.name}; portable return {found:.2f} (policies/portable.json)")
 
 
 if __name__ == "__main__":
