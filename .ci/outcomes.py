@@ -20,7 +20,7 @@ EXPECTED = {  # a reason's pattern: why CI may see it
 
 
 def unexpected(report):
-    """(test, reason) of each skipped or xfailed test of the junit report whose reason no pattern of EXPECTED matches."""
+    """(test, reason) of each skipped or xfailed test of the report whose reason no pattern of EXPECTED matches."""
     found = []
     for case in ET.parse(report).iter("testcase"):
         for node in case.findall("skipped"):

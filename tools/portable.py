@@ -8,13 +8,12 @@ and torch's scalar kernels (ATEN_CPU_CAPABILITY=default). Set both before Python
 
     MKL_CBWR=COMPATIBLE ATEN_CPU_CAPABILITY=default python td3.py --threads 1 ...
 
-  python tools/portable.py probe [MODE ...]   the committed mujoco1m__Walker2d-v4__td3 argv (3 seeds, --threads 1)
-                                              cut to 3,000 steps under each MODE ("VAR=VALUE ..."; "default" for none):
-                                              seed 1's q_mean at step 3,000, to hold against other kinds' (docs/speed.md)
-  python tools/portable.py eval POLICY.pt ... each policy's first evaluation episode (seeded seed + 100) at one thread
-                                              in the portable mode, as JSON {name: return}: what `run.sh publish`
-                                              records in RESULTS_DIR/policies/portable.json and tests/test_policies.py
-                                              checks to the digit on every machine
+  python tools/portable.py probe [MODE ...]
+      the committed mujoco1m__Walker2d-v4__td3 argv (3 seeds, --threads 1) cut to 3,000 steps under each MODE
+      ("VAR=VALUE ..."; "default" for none): seed 1's q_mean at step 3,000, against other kinds' (docs/testing.md)
+  python tools/portable.py eval POLICY.pt ...
+      each policy's first evaluation episode (seeded seed + 100) at one thread in the portable mode, as JSON: what
+      `run.sh publish` records in RESULTS_DIR/policies/portable.json, and tests/test_policies.py checks on any CPU
 """
 import contextlib
 import csv
@@ -94,4 +93,5 @@ if __name__ == "__main__":
             with tempfile.TemporaryDirectory() as folder:
                 print(f"{mode}: q_mean {q_mean(mode, Path(folder))} at step 3000 (seed 1)", flush=True)
     else:
-        raise SystemExit(f"run.sh: error: tools/portable.py takes probe [MODE ...] or eval POLICY.pt ..., not {command}")
+        raise SystemExit(f"run.sh: error: tools/portable.py takes probe [MODE ...] or eval POLICY.pt ..., not "
+                         f"{command}")
