@@ -251,6 +251,26 @@ def test_actor_maps_into_the_action_bounds(algo):
     assert (action >= actor.low).all() and (action <= actor.high).all()
 
 
+def test_every_layer_starts_as_nn_linears_uniform_within_one_over_sqrt_fan_in(algo):
+    """Every layer of the actor and of the critics, weights and biases, starts as nn.Linear's U(-1/sqrt(fan_in),
+    1/sqrt(fan_in)): no value past the bound, the largest within 10% of it on either side (256 seeds: every tensor
+    holds at least 256 draws, so a bound of 1/fan_in, at most 1/sqrt(3) of this one, cannot pass), and, where a tensor
+    holds enough draws to tell, half of them within half the bound, as a uniform's (a normal of its variance: 61%)."""
+    args = algo.parse_args(["--hidden-size", "32"])
+    agent = algo.make_agent(args, OBS, ACT, np.array(LOW), np.array(HIGH), generators(256))
+    for net in (agent.actor, agent.critic):
+        assert len(net.weights) == len(net.biases) == 3
+        for layer, (w, b) in enumerate(zip(net.weights, net.biases)):
+            bound = 1 / math.sqrt(w.shape[-2])  # fan_in: weights are (S, [N,] fan_in, fan_out)
+            for name, values in (("weights", w), ("biases", b)):
+                where = f"{type(net).__name__} layer {layer} {name}"
+                values = values.detach().flatten()
+                assert values.abs().max() <= bound * (1 + 1e-6), where
+                assert values.max() > 0.9 * bound and values.min() < -0.9 * bound, where
+                if len(values) >= 2000:
+                    assert abs(float((values.abs() < bound / 2).float().mean()) - 0.5) < 0.05, where
+
+
 def test_the_targets_start_as_copies_and_adam_steps_at_the_learning_rate(algo):
     """Algorithm 1's initialisation: the targets equal the actor and the critics but are copies of their own,
     outside autograd; two hidden layers of --hidden-size, the file's number of critics; one Adam over the actor's

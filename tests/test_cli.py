@@ -1,10 +1,11 @@
-"""The command line of each file: --help, the defaults, the files a run writes, --eval-only, one-line
-errors for bad input, a copy of the file running alone on the standard library, numpy, torch and gymnasium,
-and CPU determinism."""
+"""The command line of each file: --help, the defaults, the files a run writes, its training-return columns,
+torch's settings it makes, its tensorboard and W&B mirrors, --eval-only, one-line errors for bad input, a copy of the
+file running alone on the standard library, numpy, torch and gymnasium, and CPU determinism."""
 import ast
 import dataclasses
 import hashlib
 import importlib.metadata
+import importlib.machinery
 import importlib.util
 import json
 import math
@@ -13,6 +14,7 @@ import platform
 import re
 import shutil
 import sys
+import types
 from pathlib import Path
 
 import gymnasium as gym
@@ -20,7 +22,8 @@ import numpy as np
 import pytest
 import torch
 
-from algo_helpers import FAST, PAPER_DEFAULTS, error_of, load_ckpt, read_metrics, run_child, run_main
+from algo_helpers import (FAST, PAPER_DEFAULTS, error_of, load_ckpt, read_metrics, register_tiny_env, run_child,
+                          run_main)
 from conftest import ALGOS, KIT_DIR, ROOT, load
 
 # The flags of each file, read once at collection, so that no case is generated for a flag a file lacks
@@ -93,9 +96,22 @@ def test_defaults_are_the_papers(algo):
             assert type(getattr(args, flag)) is type(value) and getattr(args, flag) == value, flag
 
 
+# The packages whose versions config.json records
+VERSIONED = ("torch", "gymnasium", "mujoco", "numpy")
+
+
+def installed_version(package):
+    """The version pip has installed of package, or None."""
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
 def test_short_run_writes_config_metrics_and_model(algo, short_run):
-    """A short Pendulum-v1 run writes config.json (flags, file hash), metrics.csv (the documented
-    columns, a row per --log-every with the final eval) and model.pt (networks, optimizers, step)."""
+    """A short Pendulum-v1 run writes config.json (flags, file hash, the installed torch, gymnasium, MuJoCo and numpy
+    versions, the CPU's kind), metrics.csv (the documented columns, a row per --log-every with the final eval) and
+    model.pt (networks, optimizers, step)."""
     result, run_dir = short_run(algo)
     assert result["step"] == STEPS and Path(result["run_dir"]) == run_dir
     config = json.loads((run_dir / "config.json").read_text())
@@ -106,8 +122,9 @@ def test_short_run_writes_config_metrics_and_model(algo, short_run):
     assert [int(r["step"]) for r in rows] == list(range(100, STEPS + 1, 100))
     assert rows[-1]["eval_return"] and rows[-1]["critic_loss"] and rows[-1]["actor_loss"]
     assert rows[-1]["eval_success"] == ""  # Pendulum's info has no "success"
-    for key, module in (("torch", torch), ("gymnasium", gym), ("numpy", np)):  # the running versions
-        assert config[key] in (module.__version__, importlib.metadata.version(key)), key
+    # the installed versions of torch, gymnasium, MuJoCo and numpy, as pip names them (None: not installed)
+    assert set(VERSIONED) <= set(config)
+    assert {key: config.get(key) for key in VERSIONED} == {key: installed_version(key) for key in VERSIONED}
     assert config["python"] == sys.version.split()[0]
     commit = run_child(["git", "-C", str(Path(algo.__file__).parent), "rev-parse", "HEAD"], 30).stdout.strip() or None
     # (None where the file is not in a git checkout)
@@ -139,6 +156,159 @@ def test_eval_only_reproduces_the_final_eval_return(algo, short_run):
     again = algo.main([*FAST, "--eval-only", "--checkpoint", str(run_dir / "model.pt"),
                        "--eval-episodes", str(EPISODES)])
     assert again["eval_return"] == result["eval_return"]
+
+
+# ---------------------------------------------------------------------------------------------
+# What a run sets and writes besides its files: the training-return columns, torch's process-wide settings,
+# the tensorboard and Weights & Biases mirrors of the rows
+# ---------------------------------------------------------------------------------------------
+def tiny_env_run(tmp_path, steps, *flags):
+    """Flags of a cheap run of `steps` steps on the tiny env (algo_helpers.TinyStepEnv), without a checkpoint."""
+    return ["--env", register_tiny_env(), "--total-timesteps", str(steps), "--learning-starts", "10", "--batch-size",
+            "8", "--hidden-size", "8", "--eval-episodes", "1", "--no-save-model", "--output-dir", str(tmp_path), *flags]
+
+
+# The tiny env's training episodes, worked by hand: main's seeding reset is the env's episode 0, never stepped, so
+# training starts at episode 1, and odd episodes run to the TimeLimit (5 steps, rewards t = 1..5: return 15), even
+# ones terminate at t = 3 (return 6); they end at steps 5, 8, 13, 16, 21, 24, 29, ... With --log-every 4 and
+# --eval-every 14 the rows fall at steps 4, 8, 12, 14, 16, 20, 24, 28 and 30 (the last): each row's (train_return,
+# train_length, train_episodes) are the means and count of the episodes that ended in its steps, None where none did
+TRAIN_COLUMNS = ("train_return", "train_length", "train_episodes")
+TRAIN_ROWS = {4: None, 8: ((15 + 6) / 2, (5 + 3) / 2, 2), 12: None, 14: (15, 5, 1), 16: (6, 3, 1), 20: None,
+              24: ((15 + 6) / 2, (5 + 3) / 2, 2), 28: None, 30: (15, 5, 1)}
+
+
+def test_train_columns_are_the_mean_return_and_length_and_count_of_the_episodes_ended_in_the_row(algo, tmp_path):
+    """metrics.csv's train_return, train_length and train_episodes of each row, of each seed: the mean return and
+    mean length of the training episodes that ended within the row's steps (since the previous row), and their count;
+    all three empty in a row where none ended (TRAIN_ROWS, worked by hand from the tiny env)."""
+    result = algo.main(tiny_env_run(tmp_path, 30, "--num-seeds", "2", "--log-every", "4", "--eval-every", "14",
+                                    "--threads", "1", "--run-name", "run"))
+    assert len(result["run_dirs"]) == 2
+    for run_dir in map(Path, result["run_dirs"]):
+        rows = {int(row["step"]): row for row in read_metrics(run_dir / "metrics.csv")}
+        assert list(rows) == list(TRAIN_ROWS), run_dir
+        for step, want in TRAIN_ROWS.items():
+            got = [rows[step][column] for column in TRAIN_COLUMNS]
+            if want is None:
+                assert got == ["", "", ""], (run_dir, step)
+            else:
+                assert [float(v) for v in got] == pytest.approx(want, rel=1e-6), (run_dir, step)
+                assert got[2] == str(want[2]), (run_dir, step)  # a count, written as an integer
+
+
+def assert_torch_set(threads, deterministic):
+    """torch's process-wide settings after a set-up: threads, deterministic algorithms, denormals flushed to zero."""
+    assert torch.get_num_threads() == threads
+    assert torch.are_deterministic_algorithms_enabled() == deterministic
+    assert float(torch.tensor(1e-30) * torch.tensor(1e-10)) == 0  # 1e-40, a float32 denormal: flushed to zero
+
+
+def test_main_sets_torchs_threads_determinism_and_flushes_denormals_as_flagged(algo, tmp_path):
+    """main() leaves torch at --threads N threads, with deterministic algorithms exactly when --torch-deterministic is
+    given (off, as the process started, without it), and denormals flushed to zero (a product that lands on a float32
+    denormal gives 0, which it does not before); config.json records the threads."""
+    assert float(torch.tensor(1e-30) * torch.tensor(1e-10)) != 0  # (not flushed as the test starts: conftest)
+    assert not torch.are_deterministic_algorithms_enabled()
+    for threads, deterministic in ((1, False), (3, True)):
+        torch.set_flush_denormal(False)
+        result = algo.main(tiny_env_run(tmp_path, 12, "--threads", str(threads), "--run-name", f"run{threads}",
+                                        *["--torch-deterministic"] * deterministic))
+        assert_torch_set(threads, deterministic)
+        assert json.loads((Path(result["run_dir"]) / "config.json").read_text())["threads"] == threads
+
+
+# (--num-seeds, the cores the process may use) -> the default --threads 0's threads: min(seeds, cores)
+DEFAULT_THREADS = {"1-seed-4-cores": (1, 4, 1), "3-seeds-1-core": (3, 1, 1), "3-seeds-4-cores": (3, 4, 3),
+                   "6-seeds-4-cores": (6, 4, 4)}
+
+
+@pytest.mark.parametrize("case", list(DEFAULT_THREADS))
+def test_the_default_threads_are_one_a_seed_and_at_most_the_cores_the_process_may_use(algo, case, monkeypatch):
+    """--threads 0 (the default): set_up_torch gives torch one thread a seed, at most one a core of the process's CPU
+    affinity (os.sched_getaffinity, here faked), not of the machine (os.cpu_count, faked to 16)."""
+    seeds, cores, threads = DEFAULT_THREADS[case]
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cores)))
+    monkeypatch.setattr(os, "cpu_count", lambda: 16)
+    args = algo.parse_args(["--num-seeds", str(seeds)])
+    assert args.threads == 0 and not args.torch_deterministic
+    algo.set_up_torch(args)
+    assert_torch_set(threads, False)
+
+
+class FakeSummaryWriter:
+    """torch.utils.tensorboard.SummaryWriter's calls that the files make, recorded in order into .calls."""
+    made = []
+
+    def __init__(self, log_dir):
+        self.log_dir, self.calls = log_dir, []
+        self.made.append(self)
+
+    def add_scalar(self, tag, value, step):
+        self.calls.append(("add_scalar", tag, value, step))
+
+    def flush(self):
+        self.calls.append(("flush",))
+
+    def close(self):
+        self.calls.append(("close",))
+
+
+class FakeWandbRun:
+    """What wandb.init returns, its calls recorded in order into .calls."""
+
+    def __init__(self, made, **kwargs):
+        self.kwargs, self.calls = kwargs, []
+        made.append(self)
+
+    def log(self, data, step=None, **kwargs):
+        self.calls.append(("log", dict(data), step))
+
+    def finish(self, *args, **kwargs):
+        self.calls.append(("finish",))
+
+
+def finite_scalars(rows):
+    """Each metrics.csv row's finite values: {step: {column: value}} (an empty column is a nan not written)."""
+    return {int(row["step"]): {key: float(v) for key, v in row.items() if v != "" and math.isfinite(float(v))}
+            for row in rows}
+
+
+def test_tensorboard_and_track_mirror_every_finite_scalar_of_each_row_into_each_seeds_run(algo, tmp_path,
+                                                                                          monkeypatch):
+    """With --tensorboard and --track (their packages faked: neither need be installed), each seed gets its own
+    SummaryWriter on its run folder and its own wandb run (dir its run folder, named after it, its seed in the
+    config); each gets every finite value of each of that seed's metrics.csv rows at the row's step (tensorboard: one
+    add_scalar a value; wandb: one log of them all a row), nothing else, and is closed (finished) once, at the end."""
+    real_find_spec, runs = importlib.util.find_spec, []
+    fakes = {"tensorboard": importlib.machinery.ModuleSpec("tensorboard", None),
+             "wandb": importlib.machinery.ModuleSpec("wandb", None)}
+    monkeypatch.setattr(algo.importlib.util, "find_spec", lambda name, *a, **k: fakes.get(name) or real_find_spec(
+        name, *a, **k))  # parse_args's check that the packages are installed
+    monkeypatch.setattr(FakeSummaryWriter, "made", [])
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=FakeSummaryWriter))
+    monkeypatch.setitem(sys.modules, "wandb", types.SimpleNamespace(init=lambda **kw: FakeWandbRun(runs, **kw)))
+    result = algo.main(tiny_env_run(tmp_path, 20, "--num-seeds", "2", "--log-every", "5", "--eval-every", "10",
+                                    "--threads", "1", "--run-name", "run__{seed}", "--tensorboard", "--track",
+                                    "--wandb-project", "kit-test"))
+    folders = [Path(d) for d in result["run_dirs"]]
+    assert [Path(w.log_dir) for w in FakeSummaryWriter.made] == folders
+    assert [(Path(r.kwargs["dir"]), r.kwargs["name"], r.kwargs["project"], r.kwargs["config"]["seed"])
+            for r in runs] == [(folder, folder.name, "kit-test", seed) for folder, seed in zip(folders, (1, 2))]
+    for folder, writer, run in zip(folders, FakeSummaryWriter.made, runs):
+        rows = finite_scalars(read_metrics(folder / "metrics.csv"))
+        assert list(rows) == [5, 10, 15, 20] and all("critic_loss" in rows[step] for step in (15, 20))
+        assert all("eval_return" in rows[step] for step in (10, 20)), folder
+        assert writer.calls[-1] == ("close",) and writer.calls.count(("close",)) == 1, folder
+        written = {}
+        for _, tag, value, step in (call for call in writer.calls if call[0] == "add_scalar"):
+            assert (step, tag) not in written, (folder, step, tag)
+            written[step, tag] = value
+        assert written == {(step, key): pytest.approx(v, rel=1e-5) for step, row in rows.items()
+                           for key, v in row.items()}, folder
+        assert run.calls[-1] == ("finish",) and run.calls.count(("finish",)) == 1, folder
+        assert [(step, data) for _, data, step in run.calls[:-1]] == [
+            (step, pytest.approx(row, rel=1e-5)) for step, row in rows.items()], folder
 
 
 # ---------------------------------------------------------------------------------------------

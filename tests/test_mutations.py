@@ -36,6 +36,12 @@ OBJECTIVE = ALG + "test_main_actor_objective_follows_the_flags"
 DEFAULTS = CLI + "test_defaults_are_the_papers"
 FIT = PROP + "test_fit_minimises_the_mean_log_loss_plus_l2_on_w_with_a_free_intercept"
 IN_UPDATE = PROP + "test_update_fits_on_actions_over_the_action_scale_and_logs_the_fits_statistics"
+INIT_BOUND = ALG + "test_every_layer_starts_as_nn_linears_uniform_within_one_over_sqrt_fan_in"
+TRAIN_COLUMNS = CLI + "test_train_columns_are_the_mean_return_and_length_and_count_of_the_episodes_ended_in_the_row"
+TORCH_SET = CLI + "test_main_sets_torchs_threads_determinism_and_flushes_denormals_as_flagged"
+DEFAULT_THREADS = CLI + "test_the_default_threads_are_one_a_seed_and_at_most_the_cores_the_process_may_use"
+MIRRORS = CLI + "test_tensorboard_and_track_mirror_every_finite_scalar_of_each_row_into_each_seeds_run"
+SHORT_RUN = CLI + "test_short_run_writes_config_metrics_and_model"
 
 MIN_TARGET = "q_next = torch.min(q1, q2)"
 DONE_TARGET = "gamma * (1 - batch.dones) * q_next"
@@ -214,6 +220,9 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         "ddpg.py", "torch.optim.Adam(critic.parameters(), lr=args.learning_rate, **fused))",
         "torch.optim.Adam(critic.parameters(), lr=1e-3, **fused))",
         [INIT + "[ddpg]"]),
+    "td3-init-bound-one-over-fan-in": (
+        "td3.py", "bound = 1 / math.sqrt(fan_in)", "bound = 1 / fan_in",
+        [INIT_BOUND + "[td3]"]),
     "ddpgpp-learning-rate-of-td3": (
         "ddpgpp.py", "learning_rate: float = flag(3e-4,", "learning_rate: float = flag(1e-3,",
         [DEFAULTS + "[ddpgpp]", ALG + "test_adam_steps_at_the_papers_learning_rate_by_default[ddpgpp]"]),
@@ -277,6 +286,48 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
     "td3-help-without-domains": (
         "td3.py", 'help = f.metadata["help"] + f" (in {domain})" * bool(domain)', 'help = f.metadata["help"]',
         [CLI + "test_help_lists_every_flag_with_its_help_default_and_domain[td3]"]),
+    # What a run logs, sets in torch and records: the training-return columns, threads, determinism, denormals,
+    # the tensorboard and W&B mirrors of the rows, config.json's versions and CPU
+    "ddpg-train-return-summed": (
+        "ddpg.py", "[*np.mean(episodes[k], 0), len(episodes[k])]", "[*np.sum(episodes[k], 0), len(episodes[k])]",
+        [TRAIN_COLUMNS + "[ddpg]"]),
+    "td3-train-episodes-never-cleared": (
+        "td3.py", "                episodes, sums, counts = [[] for _ in seeds], [0, 0], [0, 0]",
+        "                sums, counts = [0, 0], [0, 0]",
+        [TRAIN_COLUMNS + "[td3]"]),
+    "td3-threads-flag-ignored": (
+        "td3.py", "torch.set_num_threads(args.threads or min(args.num_seeds, cores))",
+        "torch.set_num_threads(min(args.num_seeds, cores))",
+        [TORCH_SET + "[td3]"]),
+    "ddpg-threads-of-the-machine-not-the-affinity": (
+        "ddpg.py", 'cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()',
+        "cores = os.cpu_count()",
+        [DEFAULT_THREADS + "[ddpg-3-seeds-1-core]", DEFAULT_THREADS + "[ddpg-6-seeds-4-cores]"]),
+    "ddpg-torch-deterministic-ignored": (
+        "ddpg.py", "if args.torch_deterministic:", "if False:",
+        [TORCH_SET + "[ddpg]"]),
+    "ddpgpp-denormals-kept": (
+        "ddpgpp.py", "torch.set_flush_denormal(True)", "torch.set_flush_denormal(False)",
+        [TORCH_SET + "[ddpgpp]", DEFAULT_THREADS + "[ddpgpp-1-seed-4-cores]"]),
+    "td3-tensorboard-rows-all-to-the-first-seeds-writer": (
+        "td3.py", "for writer in self.writers[k:k + 1]:", "for writer in self.writers[:1]:",
+        [MIRRORS + "[td3]"]),
+    "td3-tensorboard-writer-left-open": (
+        "td3.py", "writer.close()", "writer.flush()",
+        [MIRRORS + "[td3]"]),
+    "ddpgpp-wandb-log-without-its-step": (
+        "ddpgpp.py", "tracker.log(scalars, step=step)", "tracker.log(scalars)",
+        [MIRRORS + "[ddpgpp]"]),
+    "ddpgpp-wandb-run-left-unfinished": (
+        "ddpgpp.py", "tracker.finish()", "pass",
+        [MIRRORS + "[ddpgpp]"]),
+    "ddpg-config-without-mujoco": (
+        "ddpg.py", 'for p in ("torch", "gymnasium", "mujoco", "numpy")}', 'for p in ("torch", "gymnasium", "numpy")}',
+        [SHORT_RUN + "[ddpg]"]),
+    "td3-config-cpu-of-the-platform": (
+        "td3.py", '"threads": torch.get_num_threads(), "cpu": cpu_kind(),',
+        '"threads": torch.get_num_threads(), "cpu": platform.processor(),',
+        [SHORT_RUN + "[td3]"]),
 }
 
 
