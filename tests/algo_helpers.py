@@ -2,6 +2,7 @@
 whose outputs the tests control, tiny gymnasium envs whose observations encode the step, and child
 processes under time limits that one setting scales. Tensors of the algorithm carry a leading seed axis:
 (seeds, batch, ...)."""
+import contextlib
 import csv
 import functools
 import os
@@ -182,7 +183,21 @@ class TinyStepEnv(gym.Env):
         return self._obs(), float(self.t), terminated, False, {}
 
 
+@contextlib.contextmanager
+def registered(env_id, entry_point, **kwargs):
+    """env_id registered with gymnasium (gym.register(env_id, entry_point, **kwargs)) for the with block, and gone
+    from the registry after it, so that no later test finds it; an id registered already is refused."""
+    assert env_id not in gym.registry, f"{env_id} is registered already"
+    gym.register(id=env_id, entry_point=entry_point, **kwargs)
+    try:
+        yield env_id
+    finally:
+        gym.registry.pop(env_id, None)
+
+
 def register_tiny_env():
+    """TINY_ENV registered for the test that calls this (conftest's fresh_process_state removes what a test
+    registered once it ends; the tiny_env fixture registers it for its test by name)."""
     if TINY_ENV not in gym.registry:
         gym.register(id=TINY_ENV, entry_point=TinyStepEnv, max_episode_steps=TINY_LIMIT)
     return TINY_ENV
@@ -207,6 +222,7 @@ TINY_SUCCESS_ENV = "KitTinySuccess-v0"
 
 
 def register_tiny_success_env():
+    """TINY_SUCCESS_ENV registered for the test that calls this (as register_tiny_env; fixture: tiny_success_env)."""
     if TINY_SUCCESS_ENV not in gym.registry:
         gym.register(id=TINY_SUCCESS_ENV, entry_point=TinySuccessEnv, max_episode_steps=TINY_LIMIT)
     return TINY_SUCCESS_ENV
@@ -261,6 +277,12 @@ def seconds(idle):
     return idle * slowness() * TIMEOUT_SCALE
 
 
+def limit(timeout):
+    """A limit of seconds(timeout), in words: what a test that ran past it says."""
+    return (f"{seconds(timeout):.0f} s limit ({timeout} s x slowness {slowness():.2f} x "
+            f"KIT_TIMEOUT_SCALE={TIMEOUT_SCALE:g})")
+
+
 def kill_group(proc):
     """SIGKILL the process group of a child started with start_new_session=True (gone already: nothing)."""
     try:
@@ -269,22 +291,78 @@ def kill_group(proc):
         pass
 
 
-def run_child(cmd, timeout, input=None, **kwargs):
-    """subprocess.run(cmd) with its output captured as text, in a process group of its own, under a limit of
-    seconds(timeout): past it the group is killed and the test fails with the output so far; on any other way
-    out (an interrupt) the group is killed too; and whatever the child left running when it exited."""
-    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE if input is not None else None, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True, **kwargs)
-    try:
-        out, err = proc.communicate(input, timeout=seconds(timeout))
-    except subprocess.TimeoutExpired:
-        kill_group(proc)
-        out, err = proc.communicate()
-        pytest.fail(f"{' '.join(map(str, cmd[:4]))} ... ran past its {seconds(timeout):.0f} s limit ({timeout} s x "
-                    f"slowness {slowness():.2f} x KIT_TIMEOUT_SCALE={TIMEOUT_SCALE:g}) and was killed\n--- stdout:\n"
+class Child(subprocess.Popen):
+    """subprocess.Popen(cmd, **kwargs) in a process group of its own (start_new_session), for the length of a with
+    block: however the block is left (its end, a failed assertion, a limit run past, an interrupt) the child's whole
+    group is killed (SIGKILL) and the child reaped, so that nothing it started outlives the test. stop: a signal
+    sent to the child first, and seconds(grace) for it to exit by itself (its output still read meanwhile): for a
+    child that ends what it moved into groups of its own on that signal, as tests/gpu_check.py does on SIGTERM."""
+
+    def __init__(self, cmd, stop=None, grace=10, **kwargs):
+        self.stop, self.grace = stop, grace
+        super().__init__(cmd, start_new_session=True, **kwargs)
+
+    def __exit__(self, *exc):
+        self.end()
+        return super().__exit__(*exc)  # (closes its pipes; the child is reaped already)
+
+    def end(self):
+        """stop (if any) and its grace, then SIGKILL to the whole group, and the child reaped."""
+        if self.stop is not None and self.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.send_signal(self.stop)
+            with contextlib.suppress(subprocess.TimeoutExpired, ValueError):  # (ValueError: its pipes closed)
+                self.communicate(timeout=seconds(self.grace))  # (reading its output: a full pipe blocks no exit)
+        kill_group(self)
+        self.wait()
+
+    def rest(self):
+        """What the ended child wrote to its pipes, (stdout, stderr) as text ("" for one not piped): seconds(5) at
+        most, as a descendant that left the group may hold them open."""
+        try:
+            out, err = self.communicate(timeout=seconds(5))
+        except subprocess.TimeoutExpired as held:
+            out, err = held.stdout, held.stderr
+        except ValueError:  # (its pipes closed)
+            out, err = "", ""
+        return tuple(t.decode(errors="replace") if isinstance(t, bytes) else t or "" for t in (out, err))
+
+    def failure(self, why):
+        """End the child and fail the test: why, the command, its exit status and the end of its output."""
+        self.end()
+        out, err = self.rest()
+        pytest.fail(f"{' '.join(map(str, self.args[:4]))} ...: {why} (exit status {self.returncode})\n--- stdout:\n"
                     f"{out[-3000:]}\n--- stderr:\n{err[-3000:]}")
-    finally:
-        kill_group(proc)
-        if proc.poll() is None:
-            proc.wait()
-    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+    def collect(self, timeout, input=None):
+        """communicate(input) under a limit of seconds(timeout): the child's (stdout, stderr). Past it the child
+        and its group are killed and the test fails with the output so far."""
+        try:
+            return self.communicate(input, timeout=seconds(timeout))
+        except subprocess.TimeoutExpired:
+            self.failure(f"ran past its {limit(timeout)} and was killed")
+
+
+def wait_until(condition, timeout, what, child=None):
+    """Return once condition() holds (polled every 50 ms); fail the test, naming `what` was awaited, past
+    seconds(timeout), or as soon as `child` (a Child) exits without it (that child ended, its output said)."""
+    deadline = time.time() + seconds(timeout)
+    while not condition():
+        if child is not None and child.poll() is not None and not condition():
+            child.failure(f"exited before {what}")
+        if time.time() > deadline:
+            message = f"no {what} within the {limit(timeout)}"
+            if child is not None:
+                child.failure(message)
+            pytest.fail(message)
+        time.sleep(0.05)
+
+
+def run_child(cmd, timeout, input=None, **kwargs):
+    """subprocess.run(cmd) with its output captured as text, a Child (a process group of its own, killed with
+    whatever the child left running however it ends), under a limit of seconds(timeout): past it the group is
+    killed and the test fails with the output so far."""
+    with Child(cmd, stdin=subprocess.PIPE if input is not None else None, stdout=subprocess.PIPE,
+               stderr=subprocess.PIPE, text=True, **kwargs) as child:
+        out, err = child.collect(timeout, input)
+    return subprocess.CompletedProcess(cmd, child.returncode, out, err)

@@ -17,10 +17,12 @@ With CUDA (the GPU half, about 8 minutes in all, each part under its own time bu
   cudagraphs   the same, the update compiled with mode="reduce-overhead" (captured in CUDA graphs; no flag of the
                files since --cudagraphs went: its per-seed generators were never registered with the graph)
 Without CUDA (the CPU half, what tests/test_gpu_check.py runs): correctness, sync (the harness only), speed-cpu
-and grid on the CPU, at tiny sizes (about 2 minutes on two busy cores). Each check prints one line (what, result,
-numbers) as it ends; a part that fails or runs out of time says so in one line and the next part runs. The lines
-and a JSON of every number go to DIR (default $OUT, else runs/gpu-check): gpu_check.txt, gpu_check.json, and
-gpu_check.log (the subprocesses' own output); the exit status is 1 if a check failed."""
+and grid on the CPU, at tiny sizes (about 2 minutes on two busy cores), each of its time budgets, windows and
+limits scaled as every limit of the tests is (tests/algo_helpers.py's seconds: times this machine's slowness on a
+fixed workload and KIT_TIMEOUT_SCALE). Each check prints one line (what, result, numbers) as it ends; a part that
+fails or runs out of time says so in one line and the next part runs. The lines and a JSON of every number go to DIR
+(default $OUT, else runs/gpu-check): gpu_check.txt, gpu_check.json, and gpu_check.log (the subprocesses' own
+output); the exit status is 1 if a check failed."""
 import argparse
 import contextlib
 import csv
@@ -56,6 +58,14 @@ SIZES = {
              "speed": (100, 100, 10), "ks": (1, 2), "cpu_ks": (1, 2), "grid": [2], "grid_seeds": 2, "grid_log": 50,
              "window": 3, "same_k": 2, "slack": 4},
 }
+
+
+def time_scale():
+    """What every time limit of the tests is scaled by, and its parts in words: tests/algo_helpers.py's seconds(1),
+    this machine's slowness on a fixed workload (measured once, here) times KIT_TIMEOUT_SCALE. (This file runs as
+    `python tests/gpu_check.py` too: tests/, its folder, is then the first entry of sys.path.)"""
+    from algo_helpers import TIMEOUT_SCALE, seconds, slowness
+    return seconds(1), f"this machine's slowness {slowness():.2f} x KIT_TIMEOUT_SCALE={TIMEOUT_SCALE:g}"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -155,9 +165,9 @@ def rows_of(path):
         return []
 
 
-def run_workers(report, part, jobs, deadline):
+def run_workers(report, part, jobs, deadline, grace=5):
     """Run `jobs` in one worker process, one result line each as it comes; the jobs the deadline cuts off are
-    reported as such. Returns the results."""
+    reported as such (the worker gets `grace` seconds past it to exit after its last job). Returns the results."""
     proc, results, rc = Proc([sys.executable, SELF, "--worker", json.dumps(jobs)]), [], None
     try:
         while len(results) < len(jobs):
@@ -167,7 +177,7 @@ def run_workers(report, part, jobs, deadline):
             if line.startswith("RESULT "):
                 results.append(json.loads(line[7:]))
                 report.line(part, results[-1].pop("line"), **results[-1])
-        rc = proc.wait(deadline + 5)
+        rc = proc.wait(deadline + grace)
     except TimeoutError:
         proc.kill()
     report.keep(f"{part} worker", proc.output)
@@ -373,7 +383,7 @@ def correctness(ctx, deadline):
                 c.fail(f"timed out at stage {c.stage}")
             ctx.report.line("correctness", c.summary, ok=c.ok, **c.data)
     name, proc = side[0]
-    rc = proc.wait(deadline + 20)
+    rc = proc.wait(deadline + ctx.seconds(20))
     ctx.report.keep(name, proc.output)
     counts = last_line(proc.output)
     ctx.report.line("correctness", f"stacked update = K single-seed updates (tests/test_seeds.py, cpu float64 to 1e-6"
@@ -472,12 +482,12 @@ def sync(ctx, deadline):
     k = ctx.size["same_k"]
     jobs = [{"kind": "sync", "file": name, "flags": flags, "k": k, "device": ctx.device, "run": ctx.size["run"]}
             for name, flags in [("ddpg", []), ("td3", []), ("ddpgpp", []), ("ddpgpp", ["--propensity"])]]
-    run_workers(ctx.report, "sync", jobs, deadline)
+    run_workers(ctx.report, "sync", jobs, deadline, ctx.seconds(5))
 
 
 def speed(ctx, deadline, mode, device, ks):
     part = "speed-cpu" if device == "cpu" else "speed-cuda" if mode == "eager" else mode
-    results = run_workers(ctx.report, part, ctx.jobs(mode, device, ks), deadline)
+    results = run_workers(ctx.report, part, ctx.jobs(mode, device, ks), deadline, ctx.seconds(5))
     ctx.speeds[part] = {f"{describe(r['job'])}": r.get("sps") for r in results if r["job"]["kind"] == "speed"}
 
 
@@ -486,7 +496,7 @@ def grid(ctx, deadline):
     the seed-steps per second of the whole grid over a window in which every process is updating."""
     s = ctx.size
     for k in s["grid"]:
-        if time.time() > deadline - 20:
+        if time.time() > deadline - ctx.seconds(20):
             ctx.report.line("grid", f"K={k}: not run: the part's time was spent", k=k, ok=None)
             continue
         processes = 3 * -(-s["grid_seeds"] // k)
@@ -499,19 +509,20 @@ def grid(ctx, deadline):
             folders = lambda: sorted(Path(tmp).glob("table1__*__s*"))  # noqa: E731
             starts = 1000  # run.sh's learning starts for Hopper at --steps 10**6: min(1000, steps / 10)
             updating = lambda f: [r for r in rows_of(f / "metrics.csv") if int(r["step"]) > starts + s["grid_log"]]
-            window_end = deadline - 8
+            window_end = deadline - ctx.seconds(8)
             while time.time() < window_end and proc.p.poll() is None:  # until every seed is past its first update row
                 if len(folders()) == 3 * s["grid_seeds"] and all(updating(f) for f in folders()):
                     break
                 time.sleep(0.2)
             ready = time.time()
             before = {f: len(updating(f)) for f in folders()}
-            while time.time() < min(ready + s["window"], window_end) and proc.p.poll() is None:
+            while time.time() < min(ready + ctx.seconds(s["window"]), window_end) and proc.p.poll() is None:
                 time.sleep(0.2)
             window, after = time.time() - ready, {f: len(updating(f)) for f in folders()}
             proc.kill(signal.SIGTERM)  # as a scheduler stops a job: every process of the group
-            if proc.wait(time.time() + 20) is None:
-                ctx.report.line("grid", f"K={k}: run.sh did not stop within 20 s of SIGTERM (killed)", ok=False)
+            if proc.wait(time.time() + ctx.seconds(20)) is None:
+                ctx.report.line("grid", f"K={k}: run.sh did not stop within {ctx.seconds(20):.0f} s of SIGTERM "
+                                "(killed)", ok=False)
             ctx.report.keep(f"grid K={k}", proc.output)
             per_seed = {f.name: [float(r["sps"]) for r in updating(f)[before.get(f, 0):after.get(f, 0)]]
                         for f in folders()}
@@ -533,10 +544,15 @@ def grid(ctx, deadline):
 
 
 class Context:
-    def __init__(self, report, cuda, size, warm, cpus):
+    def __init__(self, report, cuda, size, warm, cpus, scale=1.0):
         self.report, self.cuda, self.size, self.warm, self.cpus = report, cuda, SIZES[size], warm, cpus
         self.device = "cuda" if cuda else "cpu"
+        self.scale = scale  # of every time budget, window and limit: time_scale()'s in the CPU half, else 1
         self.speeds, self.grids = {}, {}
+
+    def seconds(self, idle):
+        """A time budget, window or limit of `idle` seconds, scaled."""
+        return idle * self.scale
 
     def jobs(self, mode, device, ks):
         """A speed part's jobs: with a compiler mode first whether the compiled update computes the eager one
@@ -551,7 +567,8 @@ class Context:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--budget", type=float, help="seconds for the whole check (default 480, x slack on CPU)")
+    parser.add_argument("--budget", type=float, help="seconds for the whole check (default 480; in the CPU half x "
+                        "slack x the tests' scale of a time limit)")
     parser.add_argument("--parts", default=",".join(PARTS), help="comma-separated parts (default: all of them)")
     parser.add_argument("--out", default=os.environ.get("OUT") or "runs/gpu-check", help="folder of the results")
     parser.add_argument("--size", choices=list(SIZES), help="full on CUDA, tiny without (default)")
@@ -574,10 +591,15 @@ def main(argv=None):
 
 
 def check(args, report):
-    info = setup(report, time.time() + 30)
+    scale, why = time_scale()
+    info = setup(report, time.time() + 30 * scale)  # (a limit that only catches a hang: scaled on either half)
     cuda = bool(info.get("gpu"))
-    ctx = Context(report, cuda, args.size or ("full" if cuda else "tiny"), args.warm, info.get("cpus") or 1)
-    end = report.start + (args.budget or 480 * ctx.size["slack"])
+    ctx = Context(report, cuda, args.size or ("full" if cuda else "tiny"), args.warm, info.get("cpus") or 1,
+                  1.0 if cuda else scale)
+    if not cuda:
+        report.line("limits", f"the CPU half's time budgets, windows and limits x {scale:.2f} ({why}), as the "
+                    "tests' are", scale=scale)
+    end = report.start + (args.budget or ctx.seconds(480 * ctx.size["slack"]))
     for part in [p for p in args.parts.split(",") if p]:
         if part not in PARTS:
             report.line(part, f"unknown part (parts: {', '.join(PARTS)})", ok=False)
@@ -586,9 +608,10 @@ def check(args, report):
         if needs_cuda and not cuda:
             report.line(part, "skipped: no CUDA device here", ok=None)
             continue
-        budget = budget * (end - time.time()) if budget <= 1 else budget * ctx.size["slack"]  # a share of what is left
+        # a share of what is left, or seconds
+        budget = budget * (end - time.time()) if budget <= 1 else ctx.seconds(budget * ctx.size["slack"])
         deadline, t = min(time.time() + budget, end), time.time()
-        if deadline - t < 5:
+        if deadline - t < ctx.seconds(5):
             report.line(part, "skipped: the check's time budget is spent", ok=None)
             continue
         try:
@@ -606,7 +629,8 @@ def check(args, report):
 
 
 # The parts in their order: (time budget in seconds on the GPU machine, or a share of the time left then; whether
-# it needs CUDA; what it runs). The tiny CPU half's budgets are `slack` times these: there they only catch a hang.
+# it needs CUDA; what it runs). The tiny CPU half's budgets are `slack` times these, scaled (Context.seconds): there
+# they only catch a hang.
 PARTS = {
     "correctness": (120, False, correctness),
     "sync": (40, False, sync),

@@ -6,12 +6,13 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from algo_helpers import error_of, kill_group, read_metrics, run_child, seconds
+from algo_helpers import Child, error_of, read_metrics, run_child, seconds, wait_until
 from conftest import KIT_DIR
 
 # A small, fast configuration: 200-step episodes, so steps 600, 1000, ... are episode boundaries
@@ -66,12 +67,14 @@ def resume_and_save(module, *argv):
     obs_dim, act_dim, space = envs[0].observation_space.shape[0], envs[0].action_space.shape[0], envs[0].action_space
     rngs = [torch.Generator().manual_seed(seed) for seed in seeds]
     agent = module.make_agent(args, obs_dim, act_dim, space.low, space.high, rngs)
-    run = module.Run(args, seeds, torch.device("cpu"), agent, obs_dim, act_dim)
-    ended = [ckpt["episode_boundary"] for ckpt in run.loaded]
-    buffer = module.ReplayBuffer(len(seeds), run.capacity, obs_dim, act_dim, "cpu")
-    step, updates = run.restore(agent, buffer, rngs, envs)
-    run.save(step, updates, agent, buffer, rngs, envs, ended, np.ones(len(seeds), dtype=bool))
-    module.release()
+    run = module.Run(args, seeds, torch.device("cpu"), agent, obs_dim, act_dim)  # (holds the run's folders)
+    try:
+        ended = [ckpt["episode_boundary"] for ckpt in run.loaded]
+        buffer = module.ReplayBuffer(len(seeds), run.capacity, obs_dim, act_dim, "cpu")
+        step, updates = run.restore(agent, buffer, rngs, envs)
+        run.save(step, updates, agent, buffer, rngs, envs, ended, np.ones(len(seeds), dtype=bool))
+    finally:  # (else a failure here would leave them held for the next test)
+        module.release()
     return buffer
 
 
@@ -164,18 +167,12 @@ def test_a_signal_leaves_a_checkpoint_and_a_valid_csv(ddpgpp, tmp_path, sig):
     """SIGINT/SIGTERM mid-training: the run finishes its step, flushes, checkpoints and exits non-zero."""
     cmd = [sys.executable, str(KIT_DIR / "ddpgpp.py"), *FAST, "--total-timesteps", "100000",
            "--output-dir", str(tmp_path), "--run-name", "r"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     metrics = tmp_path / "r" / "metrics.csv"
-    try:  # whatever happens here, the 100,000-step child does not outlive the test
-        deadline = time.time() + seconds(60)
-        while not metrics.exists() or len(metrics.read_text().splitlines()) < 4:  # a few rows past learning-starts
-            assert proc.poll() is None and time.time() < deadline, "the run wrote no rows past learning-starts"
-            time.sleep(0.1)
+    with Child(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as proc:  # (gone after the block)
+        wait_until(lambda: metrics.exists() and len(metrics.read_text().splitlines()) >= 4, 60,
+                   "rows past learning-starts in metrics.csv", proc)
         proc.send_signal(sig)
-        out, _ = proc.communicate(timeout=seconds(60))
-    finally:
-        kill_group(proc)
-        proc.wait()
+        out, _ = proc.collect(60)
     assert proc.returncode != 0 and f"stopped by {sig.name}" in out
     assert f"continue with --resume {tmp_path / 'r' / 'model.pt'}" in out
     lines = assert_valid_csv(metrics, ddpgpp.COLUMNS)
@@ -449,21 +446,15 @@ def test_a_run_folder_has_one_writer_at_a_time(td3, tmp_path):
     folder = tmp_path / "r"
     cmd = [sys.executable, str(KIT_DIR / "td3.py"), *FAST, "--total-timesteps", "100000", "--checkpoint-every",
            "200", "--output-dir", str(tmp_path), "--run-name", "r"]
-    first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        deadline = time.time() + seconds(60)
-        while not (folder / "model.pt").exists():
-            assert first.poll() is None and time.time() < deadline, "the first run wrote no checkpoint"
-            time.sleep(0.2)
+    # (the first stopped by SIGTERM as the block ends, however it ends: killed with its group 60 s later)
+    with Child(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stop=signal.SIGTERM, grace=60) as first:
+        wait_until((folder / "model.pt").exists, 60, "checkpoint of the first run", first)
         config = (folder / "config.json").read_bytes()
         for again in (cmd, [*cmd[:-4], "--resume", str(folder / "model.pt")]):
             second = run_child(again, 60)
             assert (second.returncode, second.stderr) == (1, lock_message(td3, folder, f"{first.pid} "
                                                                                      f"{os.uname().nodename}") + "\n")
         assert (folder / "config.json").read_bytes() == config
-    finally:
-        first.send_signal(signal.SIGTERM)
-        first.wait(seconds(60))
     steps = [int(row["step"]) for row in rows(folder / "metrics.csv")]
     assert len(steps) > 1 and steps == sorted(set(steps))
 
@@ -499,3 +490,128 @@ def test_a_folder_another_process_holds_is_refused_untouched(ddpg, tmp_path):
         assert message == lock_message(ddpg, tmp_path / "r", "4242 elsewhere")
         assert folder_bytes(tmp_path / "r") == before
     train(ddpg, "--total-timesteps", 800, "--resume", tmp_path / "r" / "model.pt")  # once it is let go
+
+
+# ---------------------------------------------------------------------------------------------
+# The tests' own child processes (algo_helpers.Child, run_child, wait_until): none outlives its test
+# ---------------------------------------------------------------------------------------------
+def gone(pid):
+    """The process has exited (no such process, or a zombie that its new parent has yet to reap), within seconds(5):
+    a SIGKILL takes effect a moment after kill() returns."""
+    deadline = time.time() + seconds(5)
+    while time.time() < deadline:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] in ("Z", "X"):
+                return True
+        except (FileNotFoundError, ProcessLookupError):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+FAMILY = 'sleep 300 & echo ready; echo "$$ $!" > "$1.new" && mv "$1.new" "$1"; wait'  # $1: the shell's pid, its child's
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states in /proc")
+def test_a_child_past_its_limit_is_killed_and_reaped_with_its_group(tmp_path):
+    """A shell whose own child sleeps 300 s, under a limit it outlives: the test fails saying so with the output so
+    far, and afterwards the shell is reaped (killed by SIGKILL) and its child gone too."""
+    pids = tmp_path / "pids"
+    with pytest.raises(pytest.fail.Exception, match=r"(?s)ran past its \d+ s limit \(0.2 s x .*--- stdout:\nready"):
+        with Child(["bash", "-c", FAMILY, "-", str(pids)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                   text=True) as child:
+            wait_until(pids.exists, 30, "pid file of the shell", child)
+            child.collect(0.2)
+    assert child.returncode == -signal.SIGKILL
+    assert all(gone(pid) for pid in map(int, pids.read_text().split()))
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states in /proc")
+def test_a_child_is_stopped_and_its_group_killed_however_its_block_ends(tmp_path):
+    """A block left by an error while its child runs: the child gets its stop signal (SIGTERM, which it traps to
+    exit 3) and exits within its grace; the child it left behind in its group is killed; wait_until fails at once
+    for a child that exits without what it waits for; run_child ends what a child that exits left running."""
+    pids = tmp_path / "pids"
+    family = "trap 'exit 3' TERM; " + FAMILY
+    with pytest.raises(RuntimeError, match="the block fails"):
+        with Child(["bash", "-c", family, "-", str(pids)], stop=signal.SIGTERM, grace=30) as child:
+            wait_until(pids.exists, 30, "pid file of the shell", child)
+            raise RuntimeError("the block fails")
+    assert child.returncode == 3
+    assert all(gone(pid) for pid in map(int, pids.read_text().split()))
+    with pytest.raises(pytest.fail.Exception, match="exited before a file that never comes"):
+        with Child(["bash", "-c", "exit 4"]) as child:
+            wait_until((tmp_path / "never").exists, 30, "a file that never comes", child)
+    assert child.returncode == 4
+    script = 'sleep 300 >/dev/null 2>&1 & echo "$!"'  # (its output elsewhere: the shell's pipes close as it exits)
+    left = run_child(["bash", "-c", script], 30)
+    assert left.returncode == 0 and gone(int(left.stdout))
+
+
+# ---------------------------------------------------------------------------------------------
+# The tests' own isolation (conftest's fresh_process_state): what a test registers, imports or holds goes with it
+# ---------------------------------------------------------------------------------------------
+INNER = '''
+import json
+import sys
+import types
+
+import gymnasium as gym
+
+
+class Still(gym.Env):
+    observation_space = action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+
+
+def test_1_registers_imports_and_replaces(tmp_path, monkeypatch):
+    gym.register("KitInner-v0", entry_point=Still)
+    (tmp_path / "inner_env.py").write_text("import gymnasium as gym\\n"
+                                           "gym.register('KitInnerModule-v0', entry_point='inner_env:Still')\\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import inner_env  # noqa: F401
+    import colorsys  # noqa: F401  (of Python's library)
+    sys.modules["inner_fake"] = types.ModuleType("inner_fake")
+    sys.modules["json"] = types.ModuleType("json")
+    del gym.registry["Pendulum-v1"]
+
+
+def test_2_finds_all_as_before_test_1_but_the_installed_module():
+    assert "KitInner-v0" not in gym.registry and "KitInnerModule-v0" not in gym.registry
+    assert "Pendulum-v1" in gym.registry
+    assert "inner_env" not in sys.modules and "inner_fake" not in sys.modules and sys.modules["json"] is json
+    assert "colorsys" in sys.modules
+
+
+def test_3_leaves_a_run_folder_held(ddpg, tmp_path):
+    ddpg.hold([tmp_path])
+    assert ddpg.HELD
+
+
+def test_4_finds_none_held(ddpg):
+    assert ddpg.HELD == []
+
+
+def test_5_registers_the_tiny_env_by_a_fixture(tiny_env):
+    assert tiny_env in gym.registry
+
+
+def test_6_finds_it_gone():
+    assert "KitTinyStep-v0" not in gym.registry
+'''
+
+
+def test_what_a_test_registers_imports_or_holds_is_gone_for_the_next(tmp_path):
+    """Tests in a pytest of their own, in order, under this conftest: an env a test registers (directly, or by
+    importing a module of its own from its tmp_path), a module object it puts into sys.modules, one it replaces and
+    an env it removes are as before it for the next test; a module of Python's library it imported stays imported;
+    a run folder it leaves held is let go of, and that test fails at its teardown, naming it; the tiny_env fixture's
+    env is gone after its test."""
+    (tmp_path / "test_inner.py").write_text(INNER)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent), "KIT_DIR": str(KIT_DIR), "KIT_TEST_ORDER": "",
+           "COLUMNS": "1000"}  # (the summary's lines whole)
+    inner = run_child([sys.executable, "-m", "pytest", "-q", "-rE", "-p", "no:cacheprovider", "-p", "no:xdist", "-p",
+                       "conftest", "test_inner.py"], 120, cwd=tmp_path, env=env)
+    assert inner.stdout.splitlines()[-1].startswith("6 passed, 1 error"), inner.stdout + inner.stderr
+    [error] = [line for line in inner.stdout.splitlines() if line.startswith("ERROR ")]
+    assert error.startswith("ERROR test_inner.py::test_3_leaves_a_run_folder_held - Failed: the test left run "
+                            "folders held, their .lock open (now let go of): {'kit_ddpg': ["), error

@@ -3,16 +3,14 @@ case ends in one line, at its start or at the failure, with nothing lost (on Pen
 import collections
 import errno
 import os
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from algo_helpers import error_of, generators, kill_group, seconds
+from algo_helpers import error_of, generators, run_child
 from conftest import KIT_DIR
 from test_resilience import FAST, buffer_rows, rows, run, train
 
@@ -256,7 +254,7 @@ def test_a_real_full_disk_is_said_in_one_line_and_nothing_is_lost(ddpg, tmp_path
     the uninterrupted run."""
     disk = tmp_path / "disk"
     disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)], capture_output=True).returncode:
+    if run_child(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)], 30).returncode:
         pytest.skip("cannot mount a tmpfs here")
     try:
         run(ddpg, tmp_path, "whole", "--total-timesteps", 1200, "--checkpoint-every", 400)
@@ -285,7 +283,7 @@ def test_a_real_full_disk_is_said_in_one_line_and_nothing_is_lost(ddpg, tmp_path
         assert rows(disk / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
         assert torch.load(disk / "r" / "model.pt", weights_only=False)["step"] == 1200
     finally:
-        subprocess.run(["umount", str(disk)])
+        run_child(["umount", str(disk)], 30)
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="reads the resident size in /proc")

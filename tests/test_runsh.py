@@ -16,13 +16,12 @@ import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import pytest
 import torch
 
-from algo_helpers import kill_group, read_metrics, run_child, seconds
+from algo_helpers import Child, read_metrics, run_child, wait_until
 from conftest import load
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -289,14 +288,16 @@ def test_seeds_resume_together_only_from_one_step(tmp_path):
 @pytest.fixture
 def fake_kit(tmp_path):
     """A copy of run.sh beside a python stub (its $PYTHON) that, instead of training, writes its arguments to
-    $OUT_ARGS/seed-<its --seed> (or $OUT_ARGS/test), sleeps $STUB_SLEEP seconds (default 0) and prints "stub ran"."""
+    $OUT_ARGS/seed-<its --seed> (or $OUT_ARGS/test), waits until the file $STUB_UNTIL exists (where it is set: a test
+    lets it go on once it has done what it does while the run runs) and prints "stub ran"."""
     kit = tmp_path / "kit"
     (kit / ".venv" / "bin").mkdir(parents=True)
     shutil.copy(RUN_SH, kit / "run.sh")
     stub = kit / ".venv" / "bin" / "python"
     stub.write_text('#!/usr/bin/env bash\nname=test args=("$@")\n'
                     'for i in "${!args[@]}"; do [[ ${args[i]} == --seed ]] && name=seed-${args[i + 1]}; done\n'
-                    'echo "$@" > "$OUT_ARGS/$name"\nsleep "${STUB_SLEEP:-0}"\necho "stub ran"\n')
+                    'echo "$@" > "$OUT_ARGS/$name"\n'
+                    'while [[ -n ${STUB_UNTIL:-} && ! -e $STUB_UNTIL ]]; do sleep 0.05; done\necho "stub ran"\n')
     stub.chmod(0o755)
     (tmp_path / "args").mkdir()
     return kit
@@ -519,7 +520,7 @@ def test_a_grid_whose_checkpoints_do_not_fit_on_the_disk_is_refused(tmp_path):
     """On a 16 MB disk: the smoke grid's two processes need 2 x 13 MB, finished runs included; one fits."""
     disk = tmp_path / "disk"
     disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(disk)], capture_output=True).returncode:
+    if run_child(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(disk)], 30).returncode:
         pytest.skip("cannot mount a tmpfs here")
     try:
         one = run_sh("smoke", "--seeds", 2, "--seeds-per-process", 2, "--output-dir", disk, "--dry-run")
@@ -528,7 +529,7 @@ def test_a_grid_whose_checkpoints_do_not_fit_on_the_disk_is_refused(tmp_path):
         assert grid.returncode == 1 and "run.sh: error: the grid's checkpoints need 0.03 GB more disk" in grid.stderr
         assert "over 90 % of the 0.02 GB free under" in grid.stderr and not list(disk.iterdir())
     finally:
-        subprocess.run(["umount", str(disk)])
+        run_child(["umount", str(disk)], 30)
 
 
 def test_publish_keeps_the_records_with_relative_paths_and_what_eval_only_needs(tmp_path):
@@ -546,7 +547,13 @@ def test_publish_keeps_the_records_with_relative_paths_and_what_eval_only_needs(
         assert run.returncode == 0, run.stderr
     stdout = run_sh("publish", out / "r", results).stdout
     policy = results / "policies" / "r.pt"
-    assert stdout.strip() == f"{policy}: td3, Pendulum-v1, seed 7, step 600; {results / 'runs' / 'r'}"
+    book = json.loads((results / "policies" / "portable.json").read_text())
+    portable = book["policies"]["r"]["return"]  # (its first evaluation episode in the portable mode)
+    assert stdout.strip() == (f"{policy}: td3, Pendulum-v1, seed 7, step 600; {results / 'runs' / 'r'}; portable "
+                              f"return {portable:.2f} (policies/portable.json)")
+    assert book["mode"] == {"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default"}
+    assert list(book["policies"]) == ["r"]
+    assert book["policies"]["r"]["cpu"].endswith("torch DEFAULT")  # (computed with torch's scalar kernels)
     config = json.loads((results / "runs" / "r" / "config.json").read_text())
     assert (results / "runs" / "r" / "metrics.csv").read_bytes() == (out / "r" / "metrics.csv").read_bytes()
     assert config["argv"][0] == config["resumes"][0]["argv"][0] == "td3.py" and len(config["resumes"]) == 1
@@ -562,6 +569,9 @@ def test_publish_keeps_the_records_with_relative_paths_and_what_eval_only_needs(
     evaluated = run_child([sys.executable, str(ROOT / "td3.py"), *flags[:-4], "--eval-only", "--checkpoint",
                            str(policy)], 60).stdout
     assert f"eval return {float(logged):.2f} " in evaluated and "episodes of seed 7" in evaluated
+    in_mode = run_child([sys.executable, str(ROOT / "td3.py"), *flags[:-6], "--eval-episodes", "1", "--eval-only",
+                         "--checkpoint", str(policy)], 60, env={**os.environ, **book["mode"]}).stdout
+    assert f"eval return {portable:.2f} +- 0.00 over 1 episodes" in in_mode
     record = json.loads((out / "r" / "config.json").read_text())
     (out / "r" / "config.json").write_text(json.dumps({**record, "args": {**record["args"], "checkpoint": "/x.pt"}}))
     for folder, reason in ((out / "r", f"{out / 'r'}/config.json names /x.pt, outside its run's folder and the kit"),
@@ -682,15 +692,11 @@ def test_a_second_run_sh_of_one_grid_is_refused_while_the_first_runs(fake_kit, t
     files do), the second and its dry run are refused in one line naming the grid's lock and the first's pid, before
     they touch any folder; the first goes on alone (each seed's run.log holds one run's output)."""
     out, stub = tmp_path / "runs", fake_kit / ".venv" / "bin" / "python"
-    env = {"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(stub), "STUB_SLEEP": str(seconds(4))}
+    go = tmp_path / "go"  # (the first's run waits for it)
+    env = {"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(stub), "STUB_UNTIL": str(go)}
     cmd = ["bash", str(fake_kit / "run.sh"), "smoke", "--output-dir", str(out), "--", "--no-check-resources"]
-    first = subprocess.Popen(cmd, env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             start_new_session=True)
-    try:
-        deadline = time.time() + seconds(30)
-        while not (tmp_path / "args" / "seed-1").exists():  # the first one's process of the grid has started
-            assert time.time() < deadline and first.poll() is None, first.communicate()
-            time.sleep(0.1)
+    with Child(cmd, env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as first:
+        wait_until((tmp_path / "args" / "seed-1").exists, 30, "start of the first one's process of the grid", first)
         lock = out / ".run.sh-smoke.lock"
         says = (f"run.sh: error: another run.sh smoke runs into {out}: its lock {lock} is held by pid {first.pid} on "
                 f"{socket.gethostname()}; wait for it, or stop it")
@@ -701,9 +707,8 @@ def test_a_second_run_sh_of_one_grid_is_refused_while_the_first_runs(fake_kit, t
                 second = run_child(cmd[:3] + dry + cmd[3:], 60, env={**os.environ, **env})
                 assert second.returncode == 1 and second.stderr.splitlines() == [says], second.stderr
             assert files_of(seeds[0]) | files_of(seeds[1]) == folders and first.poll() is None
-        stdout, stderr = first.communicate(timeout=seconds(60))
-    finally:
-        kill_group(first)
+        go.touch()
+        stdout, stderr = first.collect(60)
     assert first.returncode == 0, stderr
     assert "smoke: 2 runs in 1 processes: 0 finished before, 2 started, 0 processes failed" in stdout
     assert [(folder / "run.log").read_text() for folder in seeds] == ["stub ran\n"] * 2
@@ -741,32 +746,27 @@ def test_a_folder_whose_lock_a_run_holds_is_left_as_it_is(fake_kit, tmp_path, st
                     "their run.log); 1 processes refused, their folders in use (see above)")
 
 
+@contextlib.contextmanager
 def smoke_grid_started(fake_kit, tmp_path, env, started):
-    """`run.sh smoke` of the fake kit running in a process group of its own, once tmp_path/args/<started> exists."""
-    run = subprocess.Popen(["bash", str(fake_kit / "run.sh"), "smoke", "--output-dir", str(tmp_path / "runs"), "--",
-                            "--no-check-resources"], env={**os.environ, **env}, stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.time() + seconds(30)
-    while not (tmp_path / "args" / started).exists():
-        if time.time() > deadline or run.poll() is not None:
-            kill_group(run)
-            pytest.fail(f"the grid's first process did not start: {run.communicate()}")
-        time.sleep(0.1)
-    return run
+    """`run.sh smoke` of the fake kit, a Child for the with block (its group killed as the block ends), once
+    tmp_path/args/<started> exists."""
+    with Child(["bash", str(fake_kit / "run.sh"), "smoke", "--output-dir", str(tmp_path / "runs"), "--",
+                "--no-check-resources"], env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+               text=True) as run:
+        wait_until((tmp_path / "args" / started).exists, 30, f"args/{started} of the grid's first process", run)
+        yield run
 
 
 def test_a_run_sh_edited_while_its_grid_runs_ends_as_it_began(fake_kit, tmp_path):
     """run.sh changed on disk (a git pull) while its grid runs: bash reads a script as it goes, so run.sh must have
     read all it runs by then; it ends with its summary and status 0, not in the new file's middle."""
     stub, script = fake_kit / ".venv" / "bin" / "python", fake_kit / "run.sh"
-    env = {"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(stub), "STUB_SLEEP": str(seconds(2))}
-    run = smoke_grid_started(fake_kit, tmp_path, env, "seed-1")
-    try:
+    env = {"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(stub), "STUB_UNTIL": str(tmp_path / "go")}
+    with smoke_grid_started(fake_kit, tmp_path, env, "seed-1") as run:  # (its run waits for tmp_path/go)
         text = script.read_text()
         script.write_text(text.replace("\n", "\n# a line more, as an edit shifts what follows\n", 1))
-        stdout, stderr = run.communicate(timeout=seconds(60))
-    finally:
-        kill_group(run)
+        (tmp_path / "go").touch()
+        stdout, stderr = run.collect(60)
     assert run.returncode == 0 and stderr == "", stderr
     assert stdout.splitlines()[-1].startswith("smoke: 2 runs in 1 processes: 0 finished before, 2 started")
 
@@ -778,12 +778,13 @@ def test_a_sigterm_to_the_whole_process_group_still_logs_the_runs_last_words(fak
     stub = fake_kit / ".venv" / "bin" / "python"
     stub.write_text('#!/usr/bin/env bash\ntrap \'sleep 1; echo "stopped by SIGTERM"; exit 1\' TERM\n'
                     'echo started > "$OUT_ARGS/started"\necho "stub ran"\nsleep 60 & wait\n')
-    run = smoke_grid_started(fake_kit, tmp_path, {"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(stub)}, "started")
-    try:
-        time.sleep(0.5)
+    logs = [tmp_path / "runs" / f"smoke__Pendulum-v1__ddpgpp__s{seed}" / "run.log" for seed in (1, 2)]
+    with smoke_grid_started(fake_kit, tmp_path, {"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(stub)},
+                            "started") as run:
+        # the run's first words in both logs: tee has started, and set itself to ignore the signal (what a fixed
+        # sleep stood for)
+        wait_until(lambda: all(log.exists() and log.read_text() == "stub ran\n" for log in logs), 30,
+                   "'stub ran' in both run.logs", run)
         os.killpg(run.pid, signal.SIGTERM)
-        run.communicate(timeout=seconds(60))
-    finally:
-        kill_group(run)
-    logs = [(tmp_path / "runs" / f"smoke__Pendulum-v1__ddpgpp__s{seed}" / "run.log").read_text() for seed in (1, 2)]
-    assert logs == ["stub ran\nstopped by SIGTERM\n"] * 2
+        run.collect(60)
+    assert [log.read_text() for log in logs] == ["stub ran\nstopped by SIGTERM\n"] * 2

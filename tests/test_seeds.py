@@ -162,11 +162,11 @@ def recorded_run(module, tmp_path, name, *argv, monkeypatch):
         weights.setdefault(obj["seed"], obj)
         save(obj, f)
 
-    monkeypatch.setattr(module.ReplayBuffer, "sample", recording_sample)
-    monkeypatch.setattr(module, "randn", recording_randn)
-    monkeypatch.setattr(module.torch, "save", keep)
-    run_main(module, tmp_path, *GROUP, *argv, "--checkpoint-every", str(STARTS), name=name)
-    monkeypatch.undo()
+    with monkeypatch.context() as patch:  # (undone as the run ends, the test's other patches left as they are)
+        patch.setattr(module.ReplayBuffer, "sample", recording_sample)
+        patch.setattr(module, "randn", recording_randn)
+        patch.setattr(module.torch, "save", keep)
+        run_main(module, tmp_path, *GROUP, *argv, "--checkpoint-every", str(STARTS), name=name)
     return record, weights
 
 

@@ -4,9 +4,11 @@ Opt-in (RUN_SLURM=1, as CI sets) and slow; skipped, with that reason, without it
 slurmctld, slurmd, slurm-client and munge (apt-get install -y slurmctld slurmd slurm-client munge): with
 RUN_SLURM=1, a SLURM that is missing or does not start fails the test, as it was asked to run. The daemons
 are started with a slurm.conf in tmp_path and stopped by their pids at the end."""
+import contextlib
 import os
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -46,10 +48,11 @@ def alive(pid_file):
 
 
 def stop(pid_file):
-    """SIGTERM the daemon of this pid file and wait (seconds(10) at most) for it to exit."""
+    """SIGTERM the daemon of this pid file and wait (seconds(10) at most) for it to exit; SIGKILL it past that, so
+    that no daemon of the test outlives it."""
     try:
         pid = int(Path(pid_file).read_text())
-        os.kill(pid, 15)
+        os.kill(pid, signal.SIGTERM)
     except (OSError, ValueError):
         return
     deadline = time.time() + seconds(10)
@@ -59,6 +62,8 @@ def stop(pid_file):
         except OSError:
             return
         time.sleep(0.1)
+    with contextlib.suppress(OSError):
+        os.kill(pid, signal.SIGKILL)
 
 
 def tail(path, n=30):

@@ -49,7 +49,9 @@ def portable_returns(policies):
     """{name: return} of each policy's first evaluation episode in the portable mode, from a child process (the mode's
     variables are read as torch starts), with this CPU's kind under "cpu"."""
     child = subprocess.run([sys.executable, __file__, "eval", *map(str, policies)], env={**os.environ, **MODE},
-                           check=True, capture_output=True, text=True)
+                           capture_output=True, text=True)
+    if child.returncode:
+        raise SystemExit((child.stderr.strip().splitlines() or [f"exit status {child.returncode}"])[-1])
     return json.loads(child.stdout)
 
 
@@ -76,8 +78,9 @@ def evaluate(policies):
     for path in map(Path, policies):
         policy = torch.load(path, map_location="cpu", weights_only=False)
         with contextlib.redirect_stdout(io.StringIO()):  # (main's line of the return)
-            result = kit.load(policy["algo"]).main(["--env", policy["env"], "--eval-only", "--threads", "1",
-                                                    "--eval-episodes", "1", "--checkpoint", str(path)])
+            result = kit.load(policy["algo"]).main(["--env", policy["env"], "--hidden-size", str(policy["hidden_size"]),
+                                                    "--eval-only", "--threads", "1", "--eval-episodes", "1",
+                                                    "--checkpoint", str(path)])
         returns[path.stem] = result["eval_return"]
     return {"cpu": kit.load("td3").cpu_kind(), "returns": returns}
 
