@@ -35,7 +35,7 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 #:   mujoco1m    at 1M, 3 seeds: HalfCheetah and Walker2d x ddpgpp --propensity, td3, ddpgpp; Humanoid x those and
 #:               ddpg; ddpg on HalfCheetah, Walker2d, Hopper; td3 on HalfCheetah at CleanRL's settings (diagnostic)
 #:   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
-#: Other commands: test (python -m pytest -n 2 --dist loadfile -q [pytest args]); publish (each finished run as the
+#: Other commands: test (python -m pytest -n 2 --dist loadgroup -q [pytest args]); publish (each finished run as the
 #: repository keeps it: RESULTS_DIR/runs/<run>/ its config.json, paths relative, and metrics.csv;
 #: RESULTS_DIR/policies/<run>.pt what --eval-only needs, small enough to commit, tools/publish.py); gpu-check (the CUDA
 #: path in about 8 minutes, tests/gpu_check.py; without CUDA its CPU half); bench (seed-steps per second of each file at
@@ -442,7 +442,7 @@ submit_slurm() {
 # Dispatch
 # ---------------------------------------------------------------------------------------------
 case ${1:-} in
-  test) shift; cd "$KIT"; exec "$PY" -m pytest -n 2 --dist loadfile -q "$@" ;;
+  test) shift; cd "$KIT"; exec "$PY" -m pytest -n 2 --dist loadgroup -q "$@" ;;
   bench) shift; cd "$KIT"; exec "$PY" tools/bench.py "$@" ;;
   gpu-check) shift; cd "$KIT"; exec "$PY" tests/gpu_check.py "$@" ;;
   publish) shift; (($# >= 2)) || die "publish takes RUN_DIR ... RESULTS_DIR"; exec "$PY" "$KIT/tools/publish.py" "$@" ;;

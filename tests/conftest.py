@@ -8,7 +8,7 @@ Every test starts from the state it has when it runs alone (fresh_process_state)
 seeded, torch's process-wide settings that main() changes put back, and os.environ, the working folder, the
 signal handlers, gymnasium's registry of envs and sys.modules as they were before it, and no run folder held.
 KIT_TEST_ORDER=reverse runs the collected tests in reverse order, to show a test that depends on another having run
-before it (CI runs each file's tests in file order in one worker process: --dist loadfile)."""
+before it (CI runs each file's tests in file order in one worker process, --dist loadgroup, but for SPREAD's)."""
 import importlib.util
 import os
 import random
@@ -31,6 +31,7 @@ ALGOS = ("ddpg", "td3", "ddpgpp")
 START = {"threads": torch.get_num_threads(), "deterministic": torch.are_deterministic_algorithms_enabled(),
          "dtype": torch.get_default_dtype()}
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
+SPREAD = ("test_learning.py", "test_mutations.py", "test_digits.py")  # long cases that share nothing: spread by case
 # Where Python's own library and the installed packages lie: a module imported from there may stay imported after
 # the test that first imported it
 LIBRARY = {Path(p).resolve() for p in [*(sysconfig.get_paths()[key] for key in ("stdlib", "platstdlib", "purelib",
@@ -145,10 +146,16 @@ def pytest_report_header():
 
 
 def pytest_collection_modifyitems(items):
-    """KIT_TEST_ORDER=reverse: the tests in reverse order (any other value but empty is refused)."""
+    """Under xdist's --dist loadgroup (CI's) each test file runs whole, in file order, in one worker process, but for
+    the long independent cases of SPREAD's files: each of those is a unit of its own, taken after the whole files by
+    whichever worker is free, so that neither worker idles at the end. KIT_TEST_ORDER=reverse: the tests in reverse
+    order (any other value but empty is refused)."""
     order = os.environ.get("KIT_TEST_ORDER", "")
     if order not in ("", "reverse"):
         raise pytest.UsageError(f"KIT_TEST_ORDER={order!r}: only 'reverse' (or unset)")
+    items.sort(key=lambda item: item.path.name in SPREAD)  # (stable: each file's order kept)
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(item.nodeid if item.path.name in SPREAD else item.path.name))
     if order == "reverse":
         items.reverse()
 

@@ -401,7 +401,7 @@ def test_help_test_bench_and_errors(fake_kit, tmp_path):
         f"got --against '{tmp_path}', a folder without the kit's ddpg.py, td3.py and ddpgpp.py"), bench.stderr
     run_sh("test", "-k", "x", script=fake_kit / "run.sh", env={"OUT_ARGS": str(tmp_path / "args"),
                                                                 "PYTHON": str(fake_kit / ".venv" / "bin" / "python")})
-    assert (tmp_path / "args" / "test").read_text().split() == ["-m", "pytest", "-n", "2", "--dist", "loadfile", "-q",
+    assert (tmp_path / "args" / "test").read_text().split() == ["-m", "pytest", "-n", "2", "--dist", "loadgroup", "-q",
                                                                  "-k", "x"]
 
 
