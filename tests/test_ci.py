@@ -1,9 +1,9 @@
 """.ci/run: it runs the README's own install and test commands, and fails on a skip or xfail it does not expect."""
 import importlib.util
 import re
-import subprocess
 import sys
 
+from algo_helpers import run_child
 from conftest import ROOT
 
 spec = importlib.util.spec_from_file_location("ci_outcomes", ROOT / ".ci" / "outcomes.py")
@@ -32,12 +32,11 @@ def test_an_unexpected_skip_or_xfail_fails_ci_and_an_expected_one_does_not(tmp_p
         "@pytest.mark.xfail(reason='flaky')\ndef test_unexpected_xfail():\n    assert False\n"
         "def test_pass():\n    pass\n")
     report = tmp_path / "report.xml"
-    subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist", "--junitxml",
-                    str(report), str(tmp_path / "test_outcomes.py")], cwd=tmp_path, capture_output=True)
+    run_child([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist", "--junitxml",
+               str(report), str(tmp_path / "test_outcomes.py")], 60, cwd=tmp_path)
     assert sorted(name.rsplit("::", 1)[1] for name, _ in outcomes.unexpected(report)) == [
         "test_missing_package", "test_unexpected_xfail"]
-    check = subprocess.run([sys.executable, str(ROOT / ".ci" / "outcomes.py"), str(report)], capture_output=True,
-                           text=True)
+    check = run_child([sys.executable, str(ROOT / ".ci" / "outcomes.py"), str(report)], 30)
     assert check.returncode == 1 and check.stderr.count("ci: unexpected skip: ") == 2
     assert "scipy is not installed" in check.stderr and "test_pass" not in check.stderr
 

@@ -3,9 +3,9 @@ stale silently: the files' sizes, the mutation check's count, the fast suite's c
 reachable from the README in at most two links. (The results table is plot.py's, checked in test_plot.py; the diff
 counts in test_cli.py.)"""
 import re
-import subprocess
 import sys
 
+from algo_helpers import run_child
 from conftest import ROOT
 
 README = " ".join((ROOT / "README.md").read_text().split())
@@ -37,8 +37,8 @@ def test_the_readmes_mutation_count_is_the_checks():
 
 def test_the_readmes_fast_suite_count_is_what_pytest_collects():
     said = re.search(r"the fast suite alone \((\d+) tests", README)
-    out = subprocess.run([sys.executable, "-m", "pytest", "--co", "-q", "-m", "not slow", "-p", "no:cacheprovider"],
-                         cwd=ROOT, capture_output=True, text=True).stdout
+    out = run_child([sys.executable, "-m", "pytest", "--co", "-q", "-m", "not slow", "-p", "no:cacheprovider"], 120,
+                    cwd=ROOT).stdout
     collected = re.search(r"(\d+)/\d+ tests collected", out)
     assert said and collected and said[1] == collected[1], out[-300:]
 
