@@ -59,8 +59,9 @@ def run(kit, config, seeds, out, stop=False, timeout=None):
 
 
 def cpu_of(kit):
-    return subprocess.run([sys.executable, "-c", f"import sys; sys.path.insert(0, {str(kit)!r}); import ddpg; "
-                           "print(ddpg.cpu_kind())"], capture_output=True, text=True, check=True, timeout=120).stdout.strip()
+    code = f"import sys; sys.path.insert(0, {str(kit)!r}); import ddpg; print(ddpg.cpu_kind())"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                          timeout=120).stdout.strip()
 
 
 # Each configuration alone straight through and as a group of 3 stopped and resumed; KIT_DIGITS=all: all four cases of
