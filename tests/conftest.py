@@ -145,6 +145,10 @@ def pytest_report_header():
             f"machine's {REFERENCE} s) x KIT_TIMEOUT_SCALE={TIMEOUT_SCALE:g}")
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "xdist_group: the xdist unit a test belongs to (its file, or itself in SPREAD's)")
+
+
 def pytest_collection_modifyitems(items):
     """Under xdist's --dist loadgroup (CI's) each test file runs whole, in file order, in one worker process, but for
     the long independent cases of SPREAD's files: each of those is a unit of its own, taken after the whole files by
