@@ -146,7 +146,7 @@ def pytest_report_header():
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "xdist_group: the xdist unit a test belongs to (its file, or itself in SPREAD's)")
+    config.addinivalue_line("markers", "xdist_group: the xdist unit a test is in (its file, or itself in SPREAD's)")
 
 
 def pytest_collection_modifyitems(items):
