@@ -183,21 +183,9 @@ class TinyStepEnv(gym.Env):
         return self._obs(), float(self.t), terminated, False, {}
 
 
-@contextlib.contextmanager
-def registered(env_id, entry_point, **kwargs):
-    """env_id registered with gymnasium (gym.register(env_id, entry_point, **kwargs)) for the with block, and gone
-    from the registry after it, so that no later test finds it; an id registered already is refused."""
-    assert env_id not in gym.registry, f"{env_id} is registered already"
-    gym.register(id=env_id, entry_point=entry_point, **kwargs)
-    try:
-        yield env_id
-    finally:
-        gym.registry.pop(env_id, None)
-
-
 def register_tiny_env():
     """TINY_ENV registered for the test that calls this (conftest's fresh_process_state removes what a test
-    registered once it ends; the tiny_env fixture registers it for its test by name)."""
+    registered once it ends)."""
     if TINY_ENV not in gym.registry:
         gym.register(id=TINY_ENV, entry_point=TinyStepEnv, max_episode_steps=TINY_LIMIT)
     return TINY_ENV
@@ -222,7 +210,7 @@ TINY_SUCCESS_ENV = "KitTinySuccess-v0"
 
 
 def register_tiny_success_env():
-    """TINY_SUCCESS_ENV registered for the test that calls this (as register_tiny_env; fixture: tiny_success_env)."""
+    """TINY_SUCCESS_ENV registered for the test that calls this (as register_tiny_env)."""
     if TINY_SUCCESS_ENV not in gym.registry:
         gym.register(id=TINY_SUCCESS_ENV, entry_point=TinySuccessEnv, max_episode_steps=TINY_LIMIT)
     return TINY_SUCCESS_ENV

@@ -174,22 +174,6 @@ def load(name):
     return module
 
 
-@pytest.fixture
-def tiny_env():
-    """algo_helpers.TINY_ENV registered with gymnasium for the test, removed after it."""
-    from algo_helpers import TINY_ENV, TINY_LIMIT, TinyStepEnv, registered
-    with registered(TINY_ENV, TinyStepEnv, max_episode_steps=TINY_LIMIT) as env_id:
-        yield env_id
-
-
-@pytest.fixture
-def tiny_success_env():
-    """algo_helpers.TINY_SUCCESS_ENV registered with gymnasium for the test, removed after it."""
-    from algo_helpers import TINY_LIMIT, TINY_SUCCESS_ENV, TinySuccessEnv, registered
-    with registered(TINY_SUCCESS_ENV, TinySuccessEnv, max_episode_steps=TINY_LIMIT) as env_id:
-        yield env_id
-
-
 @pytest.fixture(scope="session")
 def ddpg():
     return load("ddpg")

@@ -591,8 +591,9 @@ def test_4_finds_none_held(ddpg):
     assert ddpg.HELD == []
 
 
-def test_5_registers_the_tiny_env_by_a_fixture(tiny_env):
-    assert tiny_env in gym.registry
+def test_5_registers_the_tiny_env():
+    from algo_helpers import register_tiny_env
+    assert register_tiny_env() in gym.registry
 
 
 def test_6_finds_it_gone():
@@ -604,8 +605,8 @@ def test_what_a_test_registers_imports_or_holds_is_gone_for_the_next(tmp_path):
     """Tests in a pytest of their own, in order, under this conftest: an env a test registers (directly, or by
     importing a module of its own from its tmp_path), a module object it puts into sys.modules, one it replaces and
     an env it removes are as before it for the next test; a module of Python's library it imported stays imported;
-    a run folder it leaves held is let go of, and that test fails at its teardown, naming it; the tiny_env fixture's
-    env is gone after its test."""
+    a run folder it leaves held is let go of, and that test fails at its teardown, naming it; the tiny env that
+    algo_helpers registers is gone after its test."""
     (tmp_path / "test_inner.py").write_text(INNER)
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent), "KIT_DIR": str(KIT_DIR), "KIT_TEST_ORDER": "",
            "COLUMNS": "1000"}  # (the summary's lines whole)

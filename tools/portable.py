@@ -74,13 +74,15 @@ def evaluate(policies):
         raise SystemExit("run.sh: error: tools/portable.py eval runs in the portable mode: " +
                          " ".join(f"{k}={v}" for k, v in MODE.items()))
     import torch
-    returns = {}
+    returns, files = {}, {}
     for path in map(Path, policies):
         policy = torch.load(path, map_location="cpu", weights_only=False)
+        if policy["algo"] not in files:  # (each file imported once)
+            files[policy["algo"]] = kit.load(policy["algo"])
         with contextlib.redirect_stdout(io.StringIO()):  # (main's line of the return)
-            result = kit.load(policy["algo"]).main(["--env", policy["env"], "--hidden-size", str(policy["hidden_size"]),
-                                                    "--eval-only", "--threads", "1", "--eval-episodes", "1",
-                                                    "--checkpoint", str(path)])
+            result = files[policy["algo"]].main(["--env", policy["env"], "--hidden-size", str(policy["hidden_size"]),
+                                                 "--eval-only", "--threads", "1", "--eval-episodes", "1",
+                                                 "--checkpoint", str(path)])
         returns[path.stem] = result["eval_return"]
     return {"cpu": kit.load("td3").cpu_kind(), "returns": returns}
 
