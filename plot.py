@@ -57,6 +57,9 @@ PAPER_RETURN = {
     ("Humanoid", "ddpgpp propensity"): 6384,
 }
 PAPER_SUCCESS = {("AdroitHandDoor", "td3"): 0, ("AdroitHandDoor", "ddpgpp"): 34}
+# The paper's budget per task (Appendix A: 10M steps, Hopper 3M), named beside a page's own
+PAPER_STEPS = {env: 3000000 if env == "Hopper" else 10000000
+               for env in ("HalfCheetah", "Walker2d", "Hopper", "Humanoid", "Ant", "Swimmer")}
 # CleanRL's published TD3 at 1M steps (training return): beside the training return of the rows of that budget only
 CLEANRL_BUDGET = 1000000
 CLEANRL = "its published TD3 and DDPG (3 seeds, training return, mean ± std; lr 3e-4, batch 256, 25k random steps)"
@@ -64,6 +67,9 @@ CLEANRL_TRAIN = {("Hopper", "td3"): "3135 ± 360", ("HalfCheetah", "td3"): "9583
                  ("Walker2d", "td3"): "4058 ± 659", ("Humanoid", "td3"): "5035 ± 22",
                  ("HalfCheetah", "ddpg"): "10374 ± 157", ("Hopper", "ddpg"): "1577 ± 819",
                  ("Walker2d", "ddpg"): "1240 ± 390", ("Humanoid", "ddpg"): "1700 ± 694"}
+# run.sh's td3 at CleanRL's settings on HalfCheetah (mujoco1m's diagnostic arm): CleanRL's number beside it too
+CLEANRL_TRAIN["HalfCheetah", "td3 learning-rate-3e-4 batch-size-256 learning-starts-25000"] = CLEANRL_TRAIN[
+    "HalfCheetah", "td3"]
 # Pages that take in other experiments' runs: experiment -> the budget, envs and methods of its page, and
 # the envs some of whose methods' runs come from another experiment (env -> that experiment and those methods);
 # its own runs all count
@@ -94,6 +100,17 @@ PROPENSITY = [
 
 def base(env):
     return env.split("-v")[0]
+
+
+def budgets(runs):
+    """Each env's budgets on a page and, for the paper's tasks, the paper's: "Humanoid-v4 300000 steps of the
+    paper's 10000000"."""
+    steps = defaultdict(set)
+    for r in runs:
+        steps[r["env"]].add(r["total"])
+    return "; ".join(f"{env} {' and '.join(map(str, sorted(steps[env], reverse=True)))} steps"
+                     + (f" of the paper's {PAPER_STEPS[base(env)]}" if base(env) in PAPER_STEPS else "")
+                     for env in sorted(steps, key=env_key))
 
 
 def natural(text):
@@ -666,7 +683,7 @@ def report(exp, runs, runs_dir):
     seeds = sorted({r["seed"] for r in runs})
     finished = sum(r["finished"] for r in runs)
     lines = [f"# {exp}", "", f"{len(runs)} runs in `{runs_dir}` ({finished} finished), seeds "
-             f"{', '.join(map(str, seeds))}; budget: the steps column. Cells are mean ± population std (numpy's "
+             f"{', '.join(map(str, seeds))}; budgets: {budgets(runs)}. Cells are mean ± population std (numpy's "
              "default, ddof=0) over the finished seeds, n = seeds, then each finished seed's value in seed order "
              "(integers; 1 decimal where all are below 100 in size).", ""]
     if len(sets) > 1:
@@ -767,7 +784,8 @@ def plot(exp, runs, path):
         ax.set_xlabel("environment steps")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(f"{exp}: mean ± std over seeds" + ("; longer runs cut at a panel's budget" if len(sets) > 1 else ""))
+    fig.suptitle(f"{exp} ({budgets(runs)}): mean ± std over seeds"
+                 + ("; longer runs cut at a panel's budget" if len(sets) > 1 else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -419,6 +419,34 @@ def test_wall_time(tmp_path):
     assert "| HalfCheetah-v4 | 1000 | 4.0 ± 1.0 (n=2): 3.0, 5.0 † | 1.0 ± 0.0 (n=1): 1.0 |" in cells
 
 
+def test_cleanrls_td3_stands_beside_td3_at_cleanrls_settings_too(tmp_path):
+    """mujoco1m's diagnostic arm, td3 at CleanRL's settings as run.sh runs it: CleanRL's HalfCheetah number stands
+    beside it as beside plain td3 (the same training-return statistic on both sides)."""
+    runs = tmp_path / "runs"
+    cheetah = ("--env", "HalfCheetah-v4", "--exp-name", "mujoco1m", "--learning-starts", "10000")
+    end = ({"step": 1000000, "eval_return": 1, "train_return": 9000, "train_episodes": 1},)
+    write_made(runs, "a", made("td3", *cheetah), end)
+    write_made(runs, "b", made("td3", *cheetah, "--learning-rate=3e-4", "--batch-size=256", "--learning-starts=25000"),
+               end)
+    plot_module = load_plot()
+    lines = plot_module.report("mujoco1m", plot_module.load_runs(runs)[0], runs)[0].splitlines()
+    table = lines[lines.index("## Training return, last 10 % of steps") + 4:]
+    arm = "td3 learning-rate-3e-4 batch-size-256 learning-starts-25000"
+    assert table[0] == f"| env | steps | td3 | CleanRL (td3) | {arm} | CleanRL ({arm}) |"
+    assert table[2].split(" | ")[3:] == ["9583 ± 126", "9000.0 ± 0.0 (n=1): 9000", "9583 ± 126 |"]
+
+
+def test_a_page_names_its_budgets_and_the_papers(runs, tmp_path):
+    """Each page's third line gives each env's budgets and, for the paper's tasks, the paper's (10M steps, Hopper
+    3M): a short run is labelled as the share of the paper's budget it is."""
+    out = tmp_path / "results"
+    plot("--runs", runs, "--out", out, "quick", "td3", block=NEITHER)
+    assert "; budgets: Hopper-v4 1000 steps of the paper's 3000000. " in (out / "quick.md").read_text().splitlines()[2]
+    assert "; budgets: Pendulum-v1 1000 steps. " in (out / "td3.md").read_text().splitlines()[2]
+    two = [dict(r, env="Humanoid-v4", total=total) for r, total in zip(load_plot().load_runs(runs)[0], (300000, 5))]
+    assert load_plot().budgets(two) == "Humanoid-v4 300000 and 5 steps of the paper's 10000000"
+
+
 def test_png_panels(runs):
     """The PNG's panels: quick's Hopper eval return, then the four propensity columns of its propensity run."""
     module = load_plot()
