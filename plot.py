@@ -57,9 +57,6 @@ PAPER_RETURN = {
     ("Humanoid", "ddpgpp propensity"): 6384,
 }
 PAPER_SUCCESS = {("AdroitHandDoor", "td3"): 0, ("AdroitHandDoor", "ddpgpp"): 34}
-# The paper's budget per task (Appendix A: 10M steps, Hopper 3M), named beside a page's own
-PAPER_STEPS = {env: 3000000 if env == "Hopper" else 10000000
-               for env in ("HalfCheetah", "Walker2d", "Hopper", "Humanoid", "Ant", "Swimmer")}
 # CleanRL's published TD3 at 1M steps (training return): beside the training return of the rows of that budget only
 CLEANRL_BUDGET = 1000000
 CLEANRL = "its published TD3 and DDPG (3 seeds, training return, mean ± std; lr 3e-4, batch 256, 25k random steps)"
@@ -82,6 +79,8 @@ NAMES = {"ddpg": "DDPG", "td3": "TD3", "ddpgpp": "DDPG++", "ddpgpp propensity": 
 BOOTSTRAP = {"n_resamples": 9999, "confidence_level": 0.95, "method": "percentile"}
 BOOTSTRAP_SEED = 0
 ENV_ORDER = ["HalfCheetah", "Walker2d", "Hopper", "Humanoid", "Ant", "Swimmer"]
+# The paper's budget per task (Appendix A: 10M steps, Hopper 3M), named beside a page's own
+PAPER_STEPS = {env: 3000000 if env == "Hopper" else 10000000 for env in ENV_ORDER}
 ALGO_ORDER = ["ddpg", "td3", "ddpgpp"]
 # ddpgpp.py --propensity's columns of metrics.csv, each row the mean over the updates of its log interval:
 # column, table title, what it is, panel title
