@@ -33,7 +33,8 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 #:   hopper      Hopper at 1M (CleanRL's budget), 3 seeds: ddpgpp --propensity, td3, ddpgpp; at 300k the ablation
 #:               (--policy-frequency 2, --policy-noise 0.2, --no-actor-min-q) and ddpgpp --learning-rate 1e-3
 #:   mujoco1m    at 1M, 3 seeds: HalfCheetah and Walker2d x ddpgpp --propensity, td3, ddpgpp; Humanoid x those and
-#:               ddpg; ddpg on HalfCheetah, Walker2d, Hopper; td3 on HalfCheetah at CleanRL's settings (diagnostic)
+#:               ddpg; ddpg on HalfCheetah, Walker2d, Hopper; td3 on HalfCheetah at CleanRL's settings (diagnostic);
+#:               Ant and Swimmer x ddpg td3 ddpgpp, then ddpgpp --propensity (Table 1's other rows)
 #:   smoke       Pendulum-v1, ddpgpp, 2 seeds, 2000 steps: a check of the pipeline (a minute)
 #: Other commands: test (python -m pytest -n 2 --dist loadgroup -q [pytest args]); publish (each finished run as the
 #: repository keeps it: RESULTS_DIR/runs/<run>/ its config.json, paths relative, and metrics.csv;
@@ -101,6 +102,8 @@ mujoco1m    3   1000000  HalfCheetah Walker2d | ddpgpp:--propensity td3 ddpgpp
 mujoco1m    3   1000000  Humanoid | ddpgpp:--propensity ddpgpp td3 ddpg
 mujoco1m    3   1000000  HalfCheetah Walker2d Hopper | ddpg
 mujoco1m    3   1000000  HalfCheetah | td3:--learning-rate=3e-4,--batch-size=256,--learning-starts=25000
+mujoco1m    3   1000000  Ant Swimmer | ddpg td3 ddpgpp
+mujoco1m    3   1000000  Ant Swimmer | ddpgpp:--propensity
 smoke       2   2000     Pendulum-v1 | ddpgpp
 "
 

@@ -113,7 +113,7 @@ def write_run(folder, steps, total, eval_last=True, checkpoint=False):
 @pytest.mark.parametrize("experiment, seeds, count", [
     ("table1", None, 6 * 3 * 10), ("table1", 2, 6 * 3 * 2), ("delay", 1, 2 * 4), ("propensity", 3, 3 * 3),
     ("adroit", 1, 2), ("ablation", 2, 5 * 2), ("quick", None, (2 * 3 + 1) * 3), ("mid", None, (2 * 3 + 3) * 3),
-    ("hopper", None, (3 + 4) * 3), ("mujoco1m", None, (2 * 3 + 4 + 3 + 1) * 3), ("smoke", None, 2)])
+    ("hopper", None, (3 + 4) * 3), ("mujoco1m", None, (2 * 3 + 4 + 3 + 1 + 2 * 4) * 3), ("smoke", None, 2)])
 def test_grid_sizes(experiment, seeds, count, tmp_path):
     """Each grid's runs, every one named apart, every seed there; the grid planned (sized) as a run would."""
     args = [experiment, "--output-dir", tmp_path, *(["--seeds", seeds] if seeds else []),
@@ -143,8 +143,9 @@ def test_mid_grid(tmp_path):
 
 def test_mujoco1m_grid(tmp_path):
     """mujoco1m, 3 seeds at 1M each: HalfCheetah and Walker2d x ddpgpp --propensity, td3, ddpgpp; Humanoid x those and
-    ddpg at the paper's learning rate for it (1e-4); ddpg on HalfCheetah, Walker2d and Hopper; and td3 on HalfCheetah
-    at CleanRL's settings (lr 3e-4, batch 256, 25000 random steps, its flags after run.sh's own, so that they hold).
+    ddpg at the paper's learning rate for it (1e-4); ddpg on HalfCheetah, Walker2d and Hopper; td3 on HalfCheetah
+    at CleanRL's settings (lr 3e-4, batch 256, 25000 random steps, its flags after run.sh's own, so that they hold);
+    Ant (burn-in 10000) and Swimmer x ddpg, td3, ddpgpp and ddpgpp --propensity (Table 1's other rows).
     Each run's burn-in and learning rate are the last of its flags, as the file reads them."""
     cells = {}
     for r in commands("mujoco1m", "--output-dir", tmp_path):
@@ -152,7 +153,8 @@ def test_mujoco1m_grid(tmp_path):
         arm = tuple((flag, r[flag]) for flag in ("learning-rate", "batch-size", "learning-starts", "propensity")
                     if flag in r)
         cells.setdefault((r["env"], r["file"], arm), set()).add(int(r["seed"]))
-    starts = {"HalfCheetah-v4": "10000", "Walker2d-v4": "1000", "Hopper-v4": "1000", "Humanoid-v4": "1000"}
+    starts = {"HalfCheetah-v4": "10000", "Walker2d-v4": "1000", "Hopper-v4": "1000", "Humanoid-v4": "1000",
+              "Ant-v4": "10000", "Swimmer-v4": "1000"}
     plain = {env: (("learning-starts", starts[env]),) for env in starts}
     humanoid = (("learning-rate", "1e-4"), ("learning-starts", "1000"))
     clean = (("learning-rate", "3e-4"), ("batch-size", "256"), ("learning-starts", "25000"))
@@ -162,7 +164,9 @@ def test_mujoco1m_grid(tmp_path):
         **{("Humanoid-v4", file, humanoid + extra): {1, 2, 3} for file, extra in
            (("ddpgpp.py", (("propensity", True),)), ("ddpgpp.py", ()), ("td3.py", ()), ("ddpg.py", ()))},
         **{(env, "ddpg.py", plain[env]): {1, 2, 3} for env in ("HalfCheetah-v4", "Walker2d-v4", "Hopper-v4")},
-        ("HalfCheetah-v4", "td3.py", clean): {1, 2, 3}}
+        ("HalfCheetah-v4", "td3.py", clean): {1, 2, 3},
+        **{(env, file, plain[env] + extra): {1, 2, 3} for env in ("Ant-v4", "Swimmer-v4") for file, extra in
+           (("ddpg.py", ()), ("td3.py", ()), ("ddpgpp.py", ()), ("ddpgpp.py", (("propensity", True),)))}}
 
 
 @pytest.mark.parametrize("pattern", ["Hopper-v4__ddpg$", "__td3", "Humanoid|__ddpg$", "propensity", "^mujoco1m__"])
