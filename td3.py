@@ -6,16 +6,12 @@ Methods"), the baseline of the DDPG++ paper, in one file.
 Twin critics and their targets; target y = r + gamma (1-d) min(Q1', Q2') at the target actor's
 action plus clipped noise (target policy smoothing); the actor and the targets updated on every
 second critic update (delayed policy updates), the actor maximising Q1.
-Defaults are the DDPG++ paper's Appendix A; gamma, tau and the buffer size are TD3's.
-One departure from Algorithm 1: one update per env step after the burn-in, interleaved with collection,
-not a whole trajectory of T steps then T updates. Appendix A's per-env settings (learning starts 10000
-on HalfCheetah and Ant, learning rate 1e-4 on Humanoid) are run.sh's to apply, not these defaults.
-Every network has a leading seed axis: --num-seeds K trains K independent seeds in lockstep, one
-batched matmul per layer for all of them; no gradient, Adam state or statistic mixes between seeds.
-What it does to the process that runs it: it writes only into its run folders (--output-dir), and sets
-OMP_WAIT_POLICY=PASSIVE where unset (on import, before torch starts), torch's CPU threads (--threads), denormals
-flushed to zero, SIGINT and SIGTERM handlers while it trains (put back after), torch's deterministic algorithms with
---torch-deterministic, and MUJOCO_GL=egl where unset with --capture-video.
+Defaults are the DDPG++ paper's Appendix A (gamma, tau and buffer size are TD3's); run.sh applies
+its per-env settings (learning starts 10000 on HalfCheetah and Ant, learning rate 1e-4 on Humanoid).
+Departing from Algorithm 1: one update per env step after the burn-in, not T steps then T updates.
+--num-seeds K trains K independent seeds in lockstep, every network with a leading seed axis.
+It writes only into its run folders; it sets OMP_WAIT_POLICY=PASSIVE (if unset), torch's threads,
+flush-denormal, SIGINT/SIGTERM handlers while training and, as flagged, determinism, MUJOCO_GL=egl.
 """
 import copy
 import math
@@ -23,7 +19,7 @@ import os
 from collections import namedtuple
 from dataclasses import dataclass, field
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts its threads: idle ones sleep, not spin
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts: idle threads sleep
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -32,46 +28,40 @@ import torch.nn as nn  # noqa: E402
 ALGO = "td3"
 
 
-# ---------------------------------------------------------------------------------------------
-# Flags
-# ---------------------------------------------------------------------------------------------
+# ---- Flags ----------------------------------------------------------------------------------
 def flag(default, help, domain=None):
-    """A flag's default, help text and domain: an interval whose ends are numbers, inf or other flags."""
+    """A flag's default, help and domain: an interval whose ends are numbers, inf or other flags."""
     return field(default=default, metadata={"help": help, "domain": domain})
 
 
 @dataclass
 class Args:  # every flag: the algorithm's, then the run's records' and the process's
-    env: str = flag("Hopper-v4", "gymnasium env id with a bounded Box action space, or module:Env-v0 for an env "
-                                 "that importing module registers (also --env-id)")
-    seed: int = flag(1, "seed of the first run: its networks, random streams, envs and action spaces (--eval-only: "
-                        "the checkpoint's unless given)", "[0, inf)")
-    num_seeds: int = flag(1, "train seeds --seed .. --seed+K-1 in lockstep in one process, each its own run folder",
-                          "[1, inf)")
+    env: str = flag("Hopper-v4", "gymnasium env id with bounded Box actions, or module:Env-v0 for"
+                                 " an env that importing module registers (also --env-id)")
+    seed: int = flag(1, "first run's seed (--eval-only: the checkpoint's unless given)", "[0, inf)")
+    num_seeds: int = flag(1, "train seeds --seed .. --seed+K-1 in lockstep, a run each", "[1, inf)")
     total_timesteps: int = flag(1_000_000, "environment steps to train for", "[1, inf)")
-    learning_starts: int = flag(1000, "steps of uniform random actions before the first update (burn-in)",
-                                "[0, --total-timesteps)")
+    learning_starts: int = flag(1000, "burn-in: uniform random actions", "[0, --total-timesteps)")
     batch_size: int = flag(100, "minibatch size", "[1, --buffer-size]")
     buffer_size: int = flag(1_000_000, "replay buffer capacity in transitions", "[1, inf)")
     learning_rate: float = flag(1e-3, "Adam learning rate of the actor and the critics", "(0, inf)")
     gamma: float = flag(0.99, "discount factor", "[0, 1)")
     tau: float = flag(0.005, "Polyak step of the targets towards the online networks", "(0, 1]")
     hidden_size: int = flag(256, "width of both hidden layers of every network", "[1, inf)")
-    exploration_noise: float = flag(0.1, "std of the Gaussian exploration noise, in units of (high-low)/2", "[0, inf)")
-    policy_frequency: int = flag(2, "update the actor and all targets on every k-th critic update", "[1, inf)")
-    policy_noise: float = flag(0.2, "std of the target policy smoothing noise, in units of (high-low)/2 (0: none)",
-                               "[0, inf)")
-    noise_clip: float = flag(0.5, "clip of the target policy smoothing noise, in units of (high-low)/2", "[0, inf)")
+    exploration_noise: float = flag(0.1, "exploration noise std, in (high-low)/2 units", "[0, inf)")
+    policy_frequency: int = flag(2, "actor and target update every k-th critic update", "[1, inf)")
+    policy_noise: float = flag(0.2, "target policy noise std, in (high-low)/2 units", "[0, inf)")
+    noise_clip: float = flag(0.5, "target policy noise clip, in (high-low)/2 units", "[0, inf)")
     eval_every: int = flag(5000, "steps between deterministic evaluations", "[1, inf)")
-    eval_episodes: int = flag(10, "episodes of each evaluation, episode i seeded seed + 100 + i", "[1, inf)")
+    eval_episodes: int = flag(10, "episodes of each evaluation, seeded seed + 100 + i", "[1, inf)")
     # The run's records: its folders, logs, checkpoints and mirrors (the plumbing below the fence)
     log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
     output_dir: str = flag("runs", "folder that holds the run folders")
-    run_name: str = flag("", "name of each run folder, {seed} filled in (default: env__algo__{seed}__time)")
-    exp_name: str = flag("", "experiment this run belongs to, for grouping in plots (default: the algorithm)")
-    checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: only at the end)", "[0, inf)")
+    run_name: str = flag("", "run folder name, {seed} filled in (default: env__algo__{seed}__time)")
+    exp_name: str = flag("", "experiment of the run, to group in plots (default: the algorithm)")
+    checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: at the end)", "[0, inf)")
     save_model: bool = flag(True, "write model.pt at the end of the run and when stopped")
-    resume: str = flag("", "continue the run of this model.pt, with its flags ({seed} in the path: its group's)")
+    resume: str = flag("", "continue this model.pt's run with its flags ({seed} in it: its group)")
     stop_after_step: int = flag(0, "stop cleanly after this step, with a checkpoint (0: never)",
                                 "[0, --total-timesteps]")
     eval_only: bool = flag(False, "evaluate --checkpoint and exit")
@@ -81,47 +71,41 @@ class Args:  # every flag: the algorithm's, then the run's records' and the proc
     wandb_project: str = flag("ddpgpp-kit", "Weights & Biases project for --track")
     # The process: device and threads
     device: str = flag("auto", "auto, cpu, cuda or cuda:N")
-    threads: int = flag(0, "torch CPU threads (0: one a seed, at most one a core it may use; idle threads sleep)",
-                        "[0, 1024]")
-    torch_deterministic: bool = flag(False,
-                                     "torch.use_deterministic_algorithms (CPU runs are deterministic without it)")
+    threads: int = flag(0, "torch CPU threads (0: one a seed, at most one a core)", "[0, 1024]")
+    torch_deterministic: bool = flag(False, "torch.use_deterministic_algorithms (CPU: not needed)")
 
 
-# ---------------------------------------------------------------------------------------------
-# Networks: the actor mu_theta and the critics Q_phi, 256-256 MLPs (Appendix A). Each seed's weights sit on a
-# leading seed axis, so one batched matmul per layer (torch.baddbmm) evaluates every seed at once.
-# Shapes: S seeds, N critics per seed, B the minibatch; the critics give (S, N, B), the actor (S, B, act_dim)
-# ---------------------------------------------------------------------------------------------
-def stacked_layers(sizes, rngs, n=None):  # one seed: [nn.Linear(i, o) for i, o in zip(sizes, sizes[1:])]
-    """The layers of an MLP of `sizes` for each seed (N = n copies per seed if n is given), each initialised like
-    nn.Linear from its own seed's generator: weights (S, [N,] fan_in, fan_out), biases (S, [N,] 1, fan_out)."""
+# ---- Networks: the actor mu_theta and the critics Q_phi, 256-256 MLPs (Appendix A) ----------
+# Every weight has a leading seed axis: one batched matmul per layer runs all S seeds at once.
+def stacked_layers(sizes, rngs, n=None):  # like [nn.Linear(i, o) for i, o in zip(sizes, sizes[1:])]
+    """An MLP's layers per seed (n copies if n), nn.Linear's init from the seed's own generator."""
     weights, biases = nn.ParameterList(), nn.ParameterList()
-    copies = () if n is None else (n,)
+    copies = () if n is None else (n,)  # weights (S, [n,] in, out), biases (S, [n,] 1, out)
     for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-        bound = 1 / math.sqrt(fan_in)  # nn.Linear's U(-1/sqrt(fan_in), 1/sqrt(fan_in)), weights then biases
+        bound = 1 / math.sqrt(fan_in)  # nn.Linear's U(-bound, bound), weights then biases
         weights.append(nn.Parameter(uniform(rngs, bound, *copies, fan_in, fan_out)))
         biases.append(nn.Parameter(uniform(rngs, bound, *copies, 1, fan_out)))
     return weights, biases
 
 
-def mlp(weights, biases, h):  # one seed: nn.Sequential(nn.Linear, nn.ReLU, nn.Linear, nn.ReLU, nn.Linear)(h)
-    """h (stack, B, in) through the layers, ReLU between: h @ w + b for every member of the stack at once."""
+def mlp(weights, biases, h):  # one seed: nn.Sequential(Linear, ReLU, Linear, ReLU, Linear)(h)
+    """h (stack, B, in) through the layers, ReLU between, for every member of the stack at once."""
     for i, (w, b) in enumerate(zip(weights, biases)):
-        h = torch.baddbmm(b, h, w)  # (stack, B, out), the stack S or S * N; w is nn.Linear's weight transposed
+        h = torch.baddbmm(b, h, w)  # b + h @ w: (stack, B, out); w is nn.Linear's weight transposed
         if i < len(weights) - 1:
             h = torch.relu(h)
     return h
 
 
 class Actor(nn.Module):
-    """mu_theta(x) of each seed: a deterministic policy, tanh squashed into [low, high].
-    (S, B, obs_dim) -> (S, B, act_dim)."""
+    """mu_theta(x) per seed, tanh squashed into [low, high]: (S, B, obs_dim) -> (S, B, act_dim)."""
 
     def __init__(self, obs_dim, act_dim, hidden, low, high, rngs):
         super().__init__()
         self.weights, self.biases = stacked_layers([obs_dim, hidden, hidden, act_dim], rngs)
-        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32, device=rngs[0].device))
-        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32, device=rngs[0].device))
+        device = rngs[0].device
+        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32, device=device))
+        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32, device=device))
         self.register_buffer("scale", (self.high - self.low) / 2)
 
     def forward(self, obs):
@@ -129,21 +113,19 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """N = n independent Q-networks Q_1..Q_N(x, u) per seed, each an MLP on [x, u].
-    (S, B, obs_dim), (S, B, act_dim) -> (S, N, B)."""
+    """N = n independent Q-networks Q_1..Q_N(x, u) per seed, each an MLP on [x, u]: (S, N, B)."""
 
     def __init__(self, obs_dim, act_dim, hidden, n, rngs):
         super().__init__()
         self.weights, self.biases = stacked_layers([obs_dim + act_dim, hidden, hidden, 1], rngs, n)
 
-    def forward(self, obs, action, first=None):  # one seed: [q(torch.cat([obs, action], -1)) for q in (q1, q2)]
-        """Q_1..Q_N(x, u) of each seed; first=k evaluates only Q_1..Q_k. The seeds' N critics run as one stack of
-        S * N MLPs, critic i of seed s at s * N + i."""
+    def forward(self, obs, action, first=None):  # one seed: [q(torch.cat([x, u], -1)) for q in qs]
+        """Q_1..Q_N(x, u) (first=k: Q_1..Q_k), a stack of S * N MLPs, seed s's Q_i at s * N + i."""
         seeds, n = obs.shape[0], first or self.weights[0].shape[1]
         h = torch.cat([obs, action], -1)  # [x, u]: (S, B, in)
         h = h.repeat_interleave(n, dim=0)  # each seed's [x, u] once per critic: (S * N, B, in)
-        weights = [w[:, :n].flatten(0, 1) for w in self.weights]  # (S, N, in, out) -> (S * N, in, out)
-        biases = [b[:, :n].flatten(0, 1) for b in self.biases]  # (S, N, 1, out) -> (S * N, 1, out)
+        weights = [w[:, :n].flatten(0, 1) for w in self.weights]  # -> (S * N, in, out)
+        biases = [b[:, :n].flatten(0, 1) for b in self.biases]  # -> (S * N, 1, out)
         return mlp(weights, biases, h).view(seeds, n, -1)  # (S * N, B, 1) -> (S, N, B)
 
 
@@ -152,10 +134,10 @@ Agent = namedtuple("Agent", "actor critic actor_target critic_target actor_opt c
 
 
 def make_agent(args, obs_dim, act_dim, low, high, rngs):
-    """Initialise the actor mu_theta, the N critics Q_phi_1..Q_phi_N and their targets (copies), and Adam for each."""
+    """The actor mu_theta, the N critics Q_phi_i, their frozen target copies, and an Adam each."""
     actor = Actor(obs_dim, act_dim, args.hidden_size, low, high, rngs)
     critic = Critic(obs_dim, act_dim, args.hidden_size, 2, rngs)  # N = 2: twin critics
-    actor_target, critic_target = (copy.deepcopy(net).requires_grad_(False) for net in (actor, critic))  # frozen
+    actor_target, critic_target = (copy.deepcopy(m).requires_grad_(False) for m in (actor, critic))
     fused = {"fused": True} if rngs[0].device.type in ("cpu", "cuda") else {"foreach": True}
     return Agent(actor, critic, actor_target, critic_target,
                  torch.optim.Adam(actor.parameters(), lr=args.learning_rate, **fused),
@@ -164,7 +146,8 @@ def make_agent(args, obs_dim, act_dim, low, high, rngs):
 
 def uniform(rngs, bound, *shape):
     """A U(-bound, bound) draw of `shape` for each seed from its own generator: (S, *shape)."""
-    return torch.stack([torch.empty(shape, device=g.device).uniform_(-bound, bound, generator=g) for g in rngs])
+    draws = [torch.empty(shape, device=g.device).uniform_(-bound, bound, generator=g) for g in rngs]
+    return torch.stack(draws)
 
 
 def randn(rngs, *shape):
@@ -172,20 +155,17 @@ def randn(rngs, *shape):
     return torch.stack([torch.randn(shape, generator=g, device=g.device) for g in rngs])
 
 
-# ---------------------------------------------------------------------------------------------
-# Replay buffer D of each seed: preallocated on the training device, sampled with one gather
-# ---------------------------------------------------------------------------------------------
+# ---- Replay buffer D of each seed: preallocated on the device, sampled with one gather ---------
 Batch = namedtuple("Batch", "obs actions rewards dones next_obs")  # (S, B, ...) each
 
 
 class ReplayBuffer:
-    """The last `capacity` transitions (x, u, r, d, x') of each seed, one row each; d marks termination
-    only. The seeds add in lockstep: transition t of every seed sits in row t % capacity."""
+    """Each seed's last `capacity` transitions (x, u, r, d, x'), the t-th in row t % capacity."""
 
     def __init__(self, seeds, capacity, obs_dim, act_dim, device, hold=False):
         self.capacity, self.obs_dim, self.act_dim = capacity, obs_dim, act_dim
-        shape = (seeds, capacity, 2 * obs_dim + act_dim + 2)  # hold: write every page now, not as it fills
-        self.data = (torch.zeros if hold else torch.empty)(shape, dtype=torch.float32, device=device)
+        shape = (seeds, capacity, 2 * obs_dim + act_dim + 2)  # a row: x, u, r, d, x'
+        self.data = (torch.zeros if hold else torch.empty)(shape, dtype=torch.float, device=device)
         self.seed_index = torch.arange(seeds, device=device)[:, None]
         self.added = 0  # transitions added per seed, ever
 
@@ -195,33 +175,30 @@ class ReplayBuffer:
 
     def add(self, obs, action, reward, terminated, next_obs):
         """One transition of each seed: arrays with a leading seed axis."""
-        rows = np.concatenate([obs, action, np.stack([reward, terminated], 1), next_obs], 1).astype(np.float32)
+        rows = np.column_stack([obs, action, reward, terminated, next_obs]).astype(np.float32)
         self.data[:, self.added % self.capacity] = torch.from_numpy(rows).to(self.data.device)
         self.added += 1
 
     def sample(self, batch_size, rngs):
         """A minibatch of each seed's own transitions, its indices drawn from its own generator."""
-        index = torch.stack([torch.randint(self.size, (batch_size,), generator=g, device=g.device) for g in rngs])
-        rows = self.data[self.seed_index, index]
-        o, a = self.obs_dim, self.act_dim
-        return Batch(rows[..., :o], rows[..., o:o + a], rows[..., o + a], rows[..., o + a + 1], rows[..., o + a + 2:])
+        idx = [torch.randint(self.size, (batch_size,), generator=g, device=g.device) for g in rngs]
+        rows = self.data[self.seed_index, torch.stack(idx)]
+        x, u, r, d, x_next = rows.split([self.obs_dim, self.act_dim, 1, 1, self.obs_dim], -1)
+        return Batch(x, u, r[..., 0], d[..., 0], x_next)
 
 
-# ---------------------------------------------------------------------------------------------
-# Algorithm 1, steps 2-6: target, actor objective, target update, and the update they make up
-# ---------------------------------------------------------------------------------------------
+# ---- Algorithm 1, steps 2-6: target, actor objective, target update, and the update ------------
+@torch.no_grad()
 def td_target(batch, actor_target, critic_target, gamma, policy_noise=0.0, noise_clip=0.5, rngs=None):
-    """Step 2: y = r + gamma (1 - d) min(Q1'(x', u'), Q2'(x', u')) at u' = mu'(x'), plus clipped noise from each
-    seed's generator where policy_noise > 0 (target policy smoothing). d is termination only: a time-limit
-    truncation bootstraps. (S, B)."""
-    with torch.no_grad():
-        next_action = actor_target(batch.next_obs)
-        if policy_noise > 0:  # target policy smoothing (TD3)
-            noise = (randn(rngs, *next_action.shape[1:]) * policy_noise).clamp(-noise_clip, noise_clip)
-            next_action = (next_action + noise * actor_target.scale).clamp(actor_target.low, actor_target.high)
-        q1, q2 = critic_target(batch.next_obs, next_action).unbind(1)  # Q1'(x', u'), Q2'(x', u'): (S, B) each
-        q_next = torch.min(q1, q2)
-        return batch.rewards + gamma * (1 - batch.dones) * q_next
+    """Step 2: y = r + gamma (1 - d) min(Q1', Q2')(x', u'), u' = mu'(x') + any clipped noise."""
+    next_action = actor_target(batch.next_obs)
+    if policy_noise > 0:  # target policy smoothing (TD3)
+        noise = (randn(rngs, *next_action.shape[1:]) * policy_noise).clamp(-noise_clip, noise_clip)
+        next_action = next_action + noise * actor_target.scale
+        next_action = next_action.clamp(actor_target.low, actor_target.high)
+    q1, q2 = critic_target(batch.next_obs, next_action).unbind(1)  # Q1', Q2' at (x', u'): (S, B)
+    q_next = torch.min(q1, q2)
+    return batch.rewards + gamma * (1 - batch.dones) * q_next
 
 
 def actor_loss(obs, action, critic):
@@ -237,17 +214,15 @@ def soft_update(target, online, tau):
 
 
 def update(agent, batch, update_actor, args, rngs):
-    """Algorithm 1, steps 2-6, on one minibatch of each seed. Each seed's losses are summed into one
-    backward pass; as no seed's parameters enter another's loss, no gradient or Adam state mixes.
-    Returns each statistic of each seed by its name, as device tensors only (no host sync)."""
+    """Algorithm 1, steps 2-6, on a minibatch of each seed: its statistics, as device tensors."""
     actor, critic, actor_target, critic_target, actor_opt, critic_opt = agent
     # Step 2: the target y
     y = td_target(batch, actor_target, critic_target, args.gamma, args.policy_noise, args.noise_clip, rngs)
     # Step 3: both critics regress y, (1/|B|) sum (y - Q_i(x, u))^2 each
     q = critic(batch.obs, batch.actions)
-    critic_loss = ((q - y[:, None]) ** 2).mean(2).sum(1)  # q (S, N, B): the mean over B, the sum over the N
+    critic_loss = ((q - y[:, None]) ** 2).mean(2).sum(1)  # q (S, N, B): mean over B, sum over N
     critic_opt.zero_grad(set_to_none=True)
-    critic_loss.sum().backward()  # (no operation across seeds, a global gradient-norm clip say, may enter here)
+    critic_loss.sum().backward()  # the seeds' sum; nothing may mix seeds here (a global clip, say)
     critic_opt.step()
     stats = {"critic_loss": critic_loss.detach(), "q_mean": q.detach().mean((1, 2))}  # (S,) each
     if not update_actor:
@@ -264,108 +239,103 @@ def update(agent, batch, update_actor, args, rngs):
     return {**stats, "actor_loss": loss.detach()}
 
 
-# ---------------------------------------------------------------------------------------------
-# Acting and evaluation: deterministic episodes on a separate env per seed, reseeded every time
-# ---------------------------------------------------------------------------------------------
+# ---- Acting, and evaluation: noiseless episodes on a separate env per seed, reseeded each time
 @torch.no_grad()
 def act(actor, obs, noise=0.0, rngs=None):
-    """mu(x) + N(0, (noise * scale)^2) for each seed, the noise from its own generator, clipped to [low, high];
-    noise=0 is the deterministic policy. obs (S, obs_dim) -> actions (S, act_dim), as numpy."""
+    """mu(x) + N(0, (noise scale)^2), each seed's noise its own, clipped to [low, high]: numpy."""
     obs = torch.as_tensor(obs, dtype=torch.float32, device=actor.low.device)
-    action = actor(obs.unsqueeze(1)).squeeze(1)  # each seed's state as a batch of B = 1: (S, 1, obs_dim)
+    action = actor(obs.unsqueeze(1)).squeeze(1)  # each seed's x as a batch of one: (S, act_dim)
     if noise > 0:
-        action = (action + randn(rngs, action.shape[-1]) * noise * actor.scale).clamp(actor.low, actor.high)
+        action = action + randn(rngs, action.shape[-1]) * noise * actor.scale
+        action = action.clamp(actor.low, actor.high)
     return action.cpu().numpy()
 
 
 def evaluate(actor, envs, seeds, episodes):
-    """(mean, std, success rate) of the returns of `episodes` noiseless episodes of each seed's actor on its
-    own env, episode i seeded seed + 100 + i; the success rate where the env's info has "success" (an
-    episode succeeds when its last step does), else nan. The seeds step in lockstep, one forward for all."""
+    """(mean, std, success rate) of each seed's returns in `episodes` noiseless episodes, episode i
+    seeded seed + 100 + i; success: of the last step, where info has it (else nan)."""
     returns, successes, current = [[] for _ in envs], [[] for _ in envs], np.zeros(len(envs))
     obs = np.stack([env.reset(seed=seed + 100)[0] for env, seed in zip(envs, seeds)])
     while any(len(r) < episodes for r in returns):
         actions = act(actor, obs)
-        for k, env in enumerate(envs):
-            if len(returns[k]) == episodes:
-                continue
-            obs[k], reward, terminated, truncated, info = env.step(actions[k])
+        for k in [k for k, r in enumerate(returns) if len(r) < episodes]:  # the seeds not done
+            obs[k], reward, terminated, truncated, info = envs[k].step(actions[k])
             current[k] += float(reward)
             if terminated or truncated:
                 returns[k].append(current[k])
                 successes[k] += [float(info["success"])] if "success" in info else []
                 current[k] = 0.0
                 if len(returns[k]) < episodes:
-                    obs[k] = env.reset(seed=seeds[k] + 100 + len(returns[k]))[0]
-    return [(float(np.mean(r)), float(np.std(r)), float(np.mean(s)) if s else math.nan) if r else (math.nan,) * 3
+                    obs[k] = envs[k].reset(seed=seeds[k] + 100 + len(returns[k]))[0]
+    return [(float(np.mean(r)), float(np.std(r)), float(np.mean(s)) if s else math.nan)
             for r, s in zip(returns, successes)]
 
 
 def set_up_torch(args):
-    """The device; torch's threads, --torch-deterministic, and denormals flushed (Adam's moments of dead ReLU units
-    decay into them, slow on CPUs)."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()  # it may use
-    torch.set_num_threads(args.threads or min(args.num_seeds, cores))  # (docs/speed.md: one seed gains nothing)
+    """The device; torch's threads, --torch-deterministic, and denormals flushed to zero."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    torch.set_num_threads(args.threads or min(args.num_seeds, cores))  # docs/speed.md
     if args.torch_deterministic:  # (imports torch's compiler stack, about 3 s, so only when asked)
         torch.use_deterministic_algorithms(True)
-    torch.set_flush_denormal(True)
-    return torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
+    torch.set_flush_denormal(True)  # dead ReLUs' Adam moments decay into them: slow on CPUs
+    auto = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(auto if args.device == "auto" else args.device)
 
 
 def make_env(env_id):
-    """The env of env_id, or one line where it cannot be made here or has no bounded Box action space."""
+    """The env of env_id; one line and exit if it cannot be made or has no bounded Box actions."""
     try:
         if env_id not in gym.registry and importlib.util.find_spec("gymnasium_robotics"):
-            gym.register_envs(importlib.import_module("gymnasium_robotics"))  # (AdroitHandDoor-v1, ...)
+            gym.register_envs(importlib.import_module("gymnasium_robotics"))  # Adroit's envs
         env = gym.make(env_id)
     except Exception as error:  # an unknown id, one gymnasium cannot parse, a missing dependency
-        fail(f"unknown env {env_id!r}, or one that cannot be made here ({type(error).__name__}: {error})")
-    if "mujoco" in sys.modules:  # its warnings as Python's, not a MUJOCO_LOG.TXT in the working folder
+        fail(f"unknown env {env_id!r} or one it cannot make here ({type(error).__name__}: {error})")
+    if "mujoco" in sys.modules:  # its warnings as Python's, not a MUJOCO_LOG.TXT file
         sys.modules["mujoco"].set_mju_user_warning(lambda text: warnings.warn(f"MuJoCo: {text}"))
-    env = gym.wrappers.FlattenObservation(env) if isinstance(env.observation_space, gym.spaces.Dict) else env
+    if isinstance(env.observation_space, gym.spaces.Dict):
+        env = gym.wrappers.FlattenObservation(env)
     space = env.action_space
-    if not isinstance(space, gym.spaces.Box) or not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
-        fail(f"{env_id} has a {type(space).__name__} action space; these algorithms need a Box with finite bounds")
+    if not isinstance(space, gym.spaces.Box) or not np.isfinite([space.low, space.high]).all():
+        fail(f"{env_id} has a {type(space).__name__} action space, not a Box with finite bounds")
     return env
 
 
-# ---------------------------------------------------------------------------------------------
-# Training loop
-# ---------------------------------------------------------------------------------------------
+# ---- Training loop --------------------------------------------------------------------------
 def main(argv=None):
-    args = parse_args(argv)  # every flag in its domain (a --resume's from its checkpoint): bad input ends here
+    args = parse_args(argv)  # every flag in its domain (a --resume's from its checkpoint)
     seeds = list(range(args.seed, args.seed + args.num_seeds))
-    device = set_up_torch(args)  # the device; torch's threads, determinism and denormals (process-wide)
+    device = set_up_torch(args)  # the device; torch's threads, determinism, denormals
     envs = [make_env(args.env) for _ in seeds]  # one env per seed to train on (the loop resets it)
     eval_envs = [make_env(args.env) for _ in seeds]  # and one to evaluate on
     for env, seed in [*zip(envs, seeds), *zip(eval_envs, [seed + 100 for seed in seeds])]:
         env.reset(seed=seed), env.action_space.seed(seed), env.observation_space.seed(seed)
-    obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
-    rngs = [torch.Generator(device).manual_seed(seed) for seed in seeds]  # each seed's own random stream
-    agent = make_agent(args, obs_dim, act_dim, envs[0].action_space.low, envs[0].action_space.high, rngs)
+    space = envs[0].action_space
+    obs_dim, act_dim = envs[0].observation_space.shape[0], space.shape[0]
+    rngs = [torch.Generator(device).manual_seed(seed) for seed in seeds]  # each seed's own stream
+    agent = make_agent(args, obs_dim, act_dim, space.low, space.high, rngs)
     if args.eval_only:
         return evaluate_checkpoint(args, agent, eval_envs)
-    # Initialise D = {}: the replay buffer, of at most --total-timesteps rows (the ring cannot wrap sooner)
+    # Initialise D = {}: the replay buffer, at most --total-timesteps rows (it never wraps sooner)
     capacity = min(args.buffer_size, args.total_timesteps)
     check_memory(len(seeds) * capacity * 4 * (2 * obs_dim + act_dim + 2), device)
     buffer = ReplayBuffer(len(seeds), capacity, obs_dim, act_dim, device)
     start, updates = restore(args, seeds, agent, buffer, rngs, envs) if args.resume else (0, 0)
 
     obs = np.zeros((len(seeds), obs_dim))
-    done = np.ones(len(seeds), dtype=bool)  # each seed's episode ended: its env resets before the next step
+    done = np.ones(len(seeds), dtype=bool)  # each seed's episode ended: its env resets first
     returns, lengths = np.zeros(len(seeds)), np.zeros(len(seeds), dtype=int)
-    episodes, sums, counts = [[] for _ in seeds], {}, {}  # since the last row: episodes, update statistics
-    with run_folders(args, seeds, device, start) as run:  # held until the loop ends; Ctrl-C sets run.signal
+    episodes, sums, counts = [[] for _ in seeds], {}, {}  # since the last row: episodes, statistics
+    with run_folders(args, seeds, device, start) as run:  # until the loop ends; Ctrl-C: run.signal
         for step in range(start + 1, args.total_timesteps + 1):
             for k in np.flatnonzero(done):  # a new episode for each seed whose last one ended
                 obs[k], _ = envs[k].reset()
             returns[done], lengths[done], done[:] = 0.0, 0, False
-            # Collect: uniform actions during burn-in, then mu(x) + exploration noise; one step of each seed's env
+            # Collect: burn-in uniform actions, then mu(x) + exploration noise; one step of each env
             if step <= args.learning_starts:
                 action = np.stack([env.action_space.sample() for env in envs])
             else:
                 action = act(agent.actor, obs, args.exploration_noise, rngs)
-            next_obs, reward, terminated = obs.copy(), np.zeros(len(seeds)), np.zeros(len(seeds), dtype=bool)
+            next_obs, reward, terminated = obs.copy(), np.zeros(len(seeds)), np.zeros_like(done)
             for k, env in enumerate(envs):
                 next_obs[k], reward[k], terminated[k], truncated, _ = env.step(action[k])
                 done[k] = terminated[k] or truncated
@@ -379,15 +349,16 @@ def main(argv=None):
             if step > args.learning_starts:
                 updates += 1
                 batch = buffer.sample(args.batch_size, rngs)
-                for key, value in update(agent, batch, updates % args.policy_frequency == 0, args, rngs).items():
+                stats = update(agent, batch, updates % args.policy_frequency == 0, args, rngs)
+                for key, value in stats.items():
                     sums[key], counts[key] = sums.get(key, 0) + value, counts.get(key, 0) + 1
 
             evaluation = None
             if step % args.eval_every == 0 or step == args.total_timesteps:
                 evaluation = evaluate(agent.actor, eval_envs, seeds, args.eval_episodes)
             last = run.signal or step in (args.stop_after_step, args.total_timesteps)
-            if evaluation is not None or step % args.log_every == 0 or last:  # a row of metrics.csv a seed
-                log(run, step, episodes, sums, counts, evaluation)  # (non-finite numbers stop the run)
+            if evaluation is not None or step % args.log_every == 0 or last:  # a row a seed
+                log(run, step, episodes, sums, counts, evaluation)  # (non-finite numbers stop it)
                 episodes, sums, counts = [[] for _ in seeds], {}, {}
             if args.checkpoint_every and step % args.checkpoint_every == 0 or last and args.save_model:
                 save(run, step, updates, agent, buffer, rngs, envs, done)
@@ -399,8 +370,8 @@ def main(argv=None):
 # =============================================================================================
 # Plumbing: the flags' checks, run folders (logs, checkpoints, resume), --eval-only; none of it the algorithm.
 # =============================================================================================
-import argparse, contextlib, dataclasses, glob, hashlib, importlib.metadata, json  # noqa: E401, E402
-import platform, re, signal, shutil, sys, time, types, warnings  # noqa: E401, E402 (the algorithm needs none)
+import argparse, contextlib, dataclasses, glob, hashlib, importlib.metadata, json, platform  # noqa: E401, E402
+import re, signal, shutil, sys, time, types, warnings  # noqa: E401, E402 (the algorithm needs none of them)
 from pathlib import Path  # noqa: E402
 
 COLUMNS = ["step", "time", "sps", "train_return", "train_length", "train_episodes", "eval_return", "eval_std",
@@ -419,24 +390,23 @@ class Parser(argparse.ArgumentParser):
 
 def parse_args(argv=None):
     """The flags, each in its domain, none that cannot go together: bad input ends here in one line, exit status 1.
-    --resume PATH takes its checkpoint's flags (with {seed}: --seed's or the lowest seed's there, naming its group);
-    a flag given beside it may differ from the checkpoint's only if CHANGEABLE."""
+    --resume PATH takes the flags of its checkpoint (with {seed}: --seed's, or the lowest seed's there, which name its
+    group); a flag given beside it may differ from the checkpoint's only if it is CHANGEABLE."""
     parser = Parser(prog=Path(__file__).name, description=__doc__.split("\n\n")[0])
     for f in dataclasses.fields(Args):
-        kind, domain = {"type": f.type} if f.type is not bool else {"action": argparse.BooleanOptionalAction}, \
-            f" (in {f.metadata['domain']})" * bool(f.metadata["domain"])
+        kind = {"action": argparse.BooleanOptionalAction} if f.type is bool else {"type": f.type}
+        domain = f" (in {f.metadata['domain']})" * bool(f.metadata["domain"])
         parser.add_argument("--" + f.name.replace("_", "-"), *["--env-id"] * (f.name == "env"), **kind,
                             default=argparse.SUPPRESS, help=f"{f.metadata['help']}{domain} (default: {f.default})")
-    given, saved = vars(parser.parse_args(argv)), {}
+    given, saved, step = vars(parser.parse_args(argv)), {}, None
     if given.get("resume"):
         path, seed = given["resume"], given.get("seed")
-        if "{seed}" in path and seed is None:
-            pattern = re.escape(path).replace(re.escape("{seed}"), r"(\d+)")
-            seed = min((int(m[1]) for m in map(lambda p: re.fullmatch(pattern, p), glob.glob(path.replace(
-                "{seed}", "*"))) if m), default="{seed}")
-        ckpt = load_checkpoint(path.replace("{seed}", str(seed)))
-        saved = {k: v for k, v in ckpt.get("args", {}).items() if k in Args.__dataclass_fields__ and k != "stop_after_step"}
-        saved.update({} if "{seed}" in path else {"seed": ckpt["seed"], "num_seeds": 1})
+        pattern, files = re.escape(path).replace(re.escape("{seed}"), r"(\d+)"), glob.glob(path.replace("{seed}", "*"))
+        found = [int(m[1]) for m in (re.fullmatch(pattern, p) for p in files) if m and "{seed}" in path]
+        ckpt = load_checkpoint(path.replace("{seed}", str(seed if seed is not None else min(found, default="{seed}"))))
+        step = ckpt.get("step")
+        saved = {k: v for k, v in ckpt.get("args", {}).items() if k in Args.__dataclass_fields__}
+        saved = {**saved, "stop_after_step": 0, **({} if "{seed}" in path else {"seed": ckpt["seed"], "num_seeds": 1})}
     for key in sorted(k for k in set(given) & set(saved) - CHANGEABLE if given[k] != saved[k]):
         fail(f"--{key.replace('_', '-')} {given[key]!r} is not its checkpoint's {saved[key]!r}: a resume keeps the "
              "run's flags, but for --" + ", --".join(sorted(k.replace("_", "-") for k in CHANGEABLE)))
@@ -453,15 +423,21 @@ def parse_args(argv=None):
         (a.seed + a.num_seeds + 99 + a.eval_episodes >= 2**32, f"--seed {a.seed}: the seeds it derives (up to seed + "
          "num-seeds + 100 + eval-episodes) must stay below 2^32, numpy's limit"),
         ("/" in a.run_name or a.run_name in (".", ".."), f"--run-name must be a folder name, without /: {a.run_name!r}"),
-        (a.eval_only != bool(a.checkpoint), "--eval-only needs --checkpoint PATH, which only it reads (--resume PATH "
+        (a.eval_only != bool(a.checkpoint), "--eval-only needs --checkpoint PATH, read by it alone (--resume PATH "
          "continues a run)"),
-        (a.eval_only and (bool(a.resume) or a.num_seeds > 1), "--eval-only evaluates one checkpoint: no --resume or "
-         "--num-seeds"),
-        (a.num_seeds > 1 and a.resume and "{seed}" not in a.resume, "--resume of several seeds needs {seed} in its path"),
+        (a.eval_only and (a.resume or a.num_seeds > 1), "--eval-only evaluates one checkpoint: no --resume, --num-seeds"),
+        (a.num_seeds > 1 and "{seed}" not in (a.resume or "{seed}"), "--resume of several seeds needs {seed} in its path"),
+        (step is not None and a.total_timesteps < step, f"--total-timesteps ({a.total_timesteps}) is below the "
+                                                        f"checkpoint's step ({step})"),
+        (step is not None and 0 < a.stop_after_step <= step, f"--stop-after-step ({a.stop_after_step}) is not after the "
+                                                             f"checkpoint's step ({step})"),
         *[(wanted and not importlib.util.find_spec(package), f"{flag} needs the {package} package: pip install {package}")
           for wanted, flag, package in ((a.tensorboard, "--tensorboard", "tensorboard"), (a.track, "--track", "wandb"))]]:
         if bad:
             fail(message)
+    if a.total_timesteps == step:
+        print(f"{a.resume}: the run is complete at step {step}, its --total-timesteps (a larger one extends it)")
+        raise SystemExit(0)
     return a
 
 
@@ -475,8 +451,8 @@ def fail(message):
 def check_memory(need, device):
     """A replay buffer over 90 % of the memory available (the GPU's free, else the host's MemAvailable) refused."""
     info = Path("/proc/meminfo").read_text() if Path("/proc/meminfo").is_file() else ""
-    kb = re.search(r"^MemAvailable:\s*(\d+)", info, re.M)
-    free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else kb and 1024 * int(kb[1])
+    free = re.search(r"^MemAvailable:\s*(\d+)", info, re.M)
+    free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else free and 1024 * int(free[1])
     if free and need > 0.9 * free:
         fail(f"the replay buffer needs {need / 1e9:.2f} GB, over 90 % of the {free / 1e9:.2f} GB available: use fewer "
              "--num-seeds or a smaller --buffer-size (tools/plan.py sizes a run with cgroups and SLURM)")
@@ -512,7 +488,7 @@ def run_folders(args, seeds, device, step):
     for folder, seed in zip(run.folders, seeds):
         folder.mkdir(parents=True, exist_ok=True)
         HELD.append(open(folder / ".lock", "a+"))
-        with contextlib.suppress(OSError):  # (held: the file names the holder)
+        with contextlib.suppress(OSError):  # (held by another process: the file names it)
             fcntl.flock(HELD[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)
             HELD[-1].truncate(0), HELD[-1].write(f"{os.getpid()} {os.uname().nodename}\n"), HELD[-1].flush()
         if HELD[-1].tell() == 0:
@@ -523,7 +499,7 @@ def run_folders(args, seeds, device, step):
         write(folder / "metrics.csv", "".join([",".join(COLUMNS) + "\n", *rows]).encode(), run)
         write(folder / "config.json", json.dumps({**old, "resumes": [*old.get("resumes", []), config]} if step
                                                  else config, indent=2).encode(), run)
-    run.mirrors, closers = [], []  # each mirror given every row: f(seed's index, row, step)
+    run.mirrors, closers = [], []  # each given every row: f(seed's index, row, step)
     if args.tensorboard:
         from torch.utils.tensorboard import SummaryWriter
         writers = [SummaryWriter(str(folder)) for folder in run.folders]
@@ -556,15 +532,15 @@ def run_folders(args, seeds, device, step):
 
 
 def write(path, data, run, step=0, rename=True):
-    """data (bytes, or a function writing to a file) into path.tmp, synced, then (rename) renamed over path, so that a
-    kill leaves the old file whole; a failed write stops the run in one line: what, why (a full disk said so), where."""
+    """data (bytes, or a function writing to a file) into path.tmp, synced, then renamed over path (unless not rename),
+    so that a kill leaves the old file whole; a failed write stops the run in one line saying what, why and where."""
     tmp = Path(f"{path}.tmp")
     try:
         with open(tmp, "wb") as f:
             data(f) if callable(data) else f.write(data)
             f.flush(), os.fsync(f.fileno())
         return os.replace(tmp, path) if rename else tmp
-    except (OSError, RuntimeError) as error:  # (torch.save reports a failed write as a RuntimeError, naming no disk)
+    except (OSError, RuntimeError) as error:  # (torch.save reports a failed write as a RuntimeError naming no disk)
         size = tmp.stat().st_size if tmp.exists() else 0
         tmp.unlink(missing_ok=True)
         full = shutil.disk_usage(next(p for p in tmp.parents if p.exists())).free <= size + 2**20
@@ -573,15 +549,15 @@ def write(path, data, run, step=0, rename=True):
 
 
 def kept(run):
-    """Where the last whole checkpoints are, with the --resume path that goes on (a group's with {seed})."""
+    """Where the last whole checkpoints are, and the --resume path that goes on (a group's with {seed})."""
     path = run.folders[0] / "model.pt" if len(run.seeds) == 1 else run_dirs(run.args, ["{seed}"])[0] / "model.pt"
     return f"its checkpoints of step {run.step} are whole: continue with --resume {path}" if run.step else (
         "it has no checkpoint yet")
 
 
 def log(run, step, episodes, sums, counts, evaluation):
-    """A row of each seed's means since the last into its metrics.csv and mirrors, and a progress line; non-finite
-    losses stop the run in one line naming the seed and its last checkpoint."""
+    """A row of each seed's means since the last into its metrics.csv and mirrors, and a progress line; a non-finite
+    statistic stops the run in one line naming the seed and its last checkpoint."""
     now, means = time.time(), {key: (sums[key] / counts[key]).tolist() for key in sums}
     sps = (step - run.since_step) / max(now - run.since, 1e-9)
     if set(means) - set(COLUMNS):
@@ -612,8 +588,9 @@ def save(run, step, updates, agent, buffer, rngs, envs, episode_ended):
     """Each seed's checkpoint, its model.pt: networks, targets, Adam's state, random streams, update count, step, the
     run's flags and its replay buffer's filled rows; every seed's written aside and synced before any is renamed."""
     def part(state, k):  # seed k's part of a state (nested dicts of tensors); a 0-dim tensor (Adam's step) whole
-        return {key: part(v, k) for key, v in state.items()} if isinstance(state, dict) else (
-            state.detach()[k] if state.dim() else state).cpu().clone()
+        if isinstance(state, dict):
+            return {key: part(v, k) for key, v in state.items()}
+        return (state.detach()[k] if state.dim() else state).cpu().clone()
     temps = []
     for k, (folder, seed) in enumerate(zip(run.folders, run.seeds)):
         state = {"algo": ALGO, "env": run.args.env, "hidden_size": run.args.hidden_size, "seed": seed,
@@ -626,8 +603,9 @@ def save(run, step, updates, agent, buffer, rngs, envs, episode_ended):
                  "buffer": {"rows": buffer.data[k, :buffer.size].cpu().clone(), "added": buffer.added}}
         try:
             temps.append(write(folder / "model.pt", lambda f: torch.save(state, f), run, step, rename=False))
-        except SystemExit:  # (one seed's failed: the others' removed too)
-            [tmp.unlink() for tmp in temps]
+        except SystemExit:  # (one seed's write failed: the others' are removed too)
+            for tmp in temps:
+                tmp.unlink()
             raise
     for tmp in temps:
         os.replace(tmp, tmp.with_suffix(""))
@@ -635,11 +613,11 @@ def save(run, step, updates, agent, buffer, rngs, envs, episode_ended):
 
 
 def restore(args, seeds, agent, buffer, rngs, envs):
-    """Each seed's networks, Adam's state, random streams and replay buffer as its --resume checkpoint holds them;
-    returns the checkpoint's step and update count."""
+    """Each seed's networks, Adam's state, random streams and replay buffer from its checkpoint; its step, updates."""
     def stacked(parts):  # a group's state from its seeds' parts
-        return {key: stacked([p[key] for p in parts]) for key in parts[0]} if isinstance(parts[0], dict) else (
-            torch.stack(parts) if parts[0].dim() else parts[0])
+        if isinstance(parts[0], dict):
+            return {key: stacked([p[key] for p in parts]) for key in parts[0]}
+        return torch.stack(parts) if parts[0].dim() else parts[0]
     paths = [Path(args.resume.replace("{seed}", str(seed))) for seed in seeds]
     loaded = [load_checkpoint(path, args, buffer.obs_dim, buffer.act_dim, s) for path, s in zip(paths, seeds)]
     step = loaded[0]["step"]
@@ -647,16 +625,9 @@ def restore(args, seeds, agent, buffer, rngs, envs):
         (any(c["step"] != step for c in loaded), "the checkpoints are at different steps (" + ", ".join(
             f"seed {s}: {c['step']}" for s, c in zip(seeds, loaded)) + "): resume them in groups of one step each"),
         (any("rows" not in (c.get("buffer") or {}) for c in loaded), f"{args.resume} holds no replay buffer (a "
-         "published policy, or a checkpoint of an older file), so it cannot be resumed; --eval-only reads it"),
-        (args.total_timesteps < step, f"--total-timesteps ({args.total_timesteps}) is below the checkpoint's step"),
-        (0 < args.stop_after_step <= step, f"--stop-after-step ({args.stop_after_step}) must be after the "
-                                           f"checkpoint's step ({step})")]:
+         "published policy, or a checkpoint of an older file), so it cannot be resumed; --eval-only reads it")]:
         if bad:
             fail(message)
-    if args.total_timesteps == step:
-        print(f"{args.resume}: the run is complete at step {step}, its --total-timesteps; nothing to do (a larger "
-              "--total-timesteps extends it)")
-        raise SystemExit(0)
     with torch.no_grad():
         for net, (name, t) in ((net, p) for net in NETWORKS for p in getattr(agent, net).named_parameters()):
             t.copy_(torch.stack([c[net][name] for c in loaded]))
@@ -687,12 +658,11 @@ def finish(run, step):
 
 
 def load_checkpoint(path, args=None, obs_dim=None, act_dim=None, seed=None):
-    """The checkpoint at `path`, its tensors mapped from the file, or one line if it cannot be read or (given args) is
-    of another algorithm, env, network or seed."""
+    """The checkpoint at path (its tensors mapped), or one line: unreadable, or not of this file, env, network, seed."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
         found = {k: ckpt.get(k) for k in ("algo", "env", "hidden_size", "obs_dim", "act_dim", "seed")}
-    except Exception as error:  # noqa: BLE001 (a missing file, another format: either one line)
+    except Exception as error:  # noqa: BLE001 (a missing file, another format: either in one line)
         fail(f"cannot read checkpoint {path}: {type(error).__name__}: {error}")
     for key, value in ({"algo": ALGO, "env": args.env, "hidden_size": args.hidden_size, "obs_dim": obs_dim,
                         "act_dim": act_dim, **({} if seed is None else {"seed": seed})} if args else {}).items():
@@ -702,12 +672,11 @@ def load_checkpoint(path, args=None, obs_dim=None, act_dim=None, seed=None):
 
 
 def cpu_kind():
-    """What decides a CPU run's float rounding: the CPU's make and model (Linux's /proc/cpuinfo, else the platform's
-    name) and the instruction set that torch's kernels use."""
-    text = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
-    info = dict(map(str.strip, line.split(":", 1)) for line in text.split("\n\n")[0].splitlines() if ":" in line)
+    """What decides a CPU run's float rounding: the CPU's make and model, and the instruction set of torch's kernels."""
+    text = Path("/proc/cpuinfo").read_text().split("\n\n")[0] if Path("/proc/cpuinfo").is_file() else ""
+    info = dict(re.findall(r"^(vendor_id|cpu family|model|stepping|model name)\s*: *(.*?) *$", text, re.M))
     make = ("{vendor_id} family {cpu family} model {model} stepping {stepping} ({model name})".format_map(info)
-            if {"vendor_id", "cpu family", "model", "stepping", "model name"} <= set(info) else platform.processor())
+            if len(info) == 5 else platform.processor())
     return f"{make}, torch {torch.backends.cpu.get_cpu_capability()}"
 
 
