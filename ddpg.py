@@ -268,20 +268,22 @@ def set_up_torch(args):
     if args.torch_deterministic:  # (imports torch's compiler stack, about 3 s, so only when asked)
         torch.use_deterministic_algorithms(True)
     torch.set_flush_denormal(True)  # dead ReLUs' Adam moments decay into them: slow on CPUs
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", os.getcwd())  # else Adam's first step: /tmp
     auto = "cuda" if torch.cuda.is_available() else "cpu"
     return torch.device(auto if args.device == "auto" else args.device)
 
 
 def make_env(env_id):
     """The env of env_id; one line and exit if it cannot be made or has no bounded Box actions."""
+    if importlib.util.find_spec("mujoco"):  # its warnings as Python's, not a MUJOCO_LOG.TXT file
+        import mujoco
+        mujoco.set_mju_user_warning(lambda text: warnings.warn(f"MuJoCo: {text}"))
     try:
         if env_id not in gym.registry and importlib.util.find_spec("gymnasium_robotics"):
             gym.register_envs(importlib.import_module("gymnasium_robotics"))  # Adroit's envs
         env = gym.make(env_id)
-    except Exception as error:  # an unknown id, one gymnasium cannot parse, a missing dependency
+    except Exception as error:  # noqa: BLE001 (an unknown id, a bad one, a missing dependency)
         fail(f"unknown env {env_id!r} or one it cannot make here ({type(error).__name__}: {error})")
-    if "mujoco" in sys.modules:  # its warnings as Python's, not a MUJOCO_LOG.TXT file
-        sys.modules["mujoco"].set_mju_user_warning(lambda text: warnings.warn(f"MuJoCo: {text}"))
     if isinstance(env.observation_space, gym.spaces.Dict):
         env = gym.wrappers.FlattenObservation(env)
     space = env.action_space
@@ -360,8 +362,8 @@ def main(argv=None):
 # =============================================================================================
 # Plumbing: the flags' checks, run folders (logs, checkpoints, resume), --eval-only; none of it the algorithm.
 # =============================================================================================
-import argparse, contextlib, dataclasses, glob, hashlib, importlib.metadata, json, platform  # noqa: E401, E402
-import re, signal, shutil, sys, time, types, warnings  # noqa: E401, E402 (the algorithm needs none of them)
+import argparse, contextlib, dataclasses, functools, glob, hashlib, importlib.metadata, json  # noqa: E401, E402
+import platform, re, signal, shutil, sys, time, types, warnings  # noqa: E401, E402 (the algorithm needs none)
 from pathlib import Path  # noqa: E402
 
 COLUMNS = ["step", "time", "sps", "train_return", "train_length", "train_episodes", "eval_return", "eval_std",
@@ -405,24 +407,28 @@ def parse_args(argv=None):
     for f in (f for f in dataclasses.fields(Args) if f.metadata["domain"]):
         value, domain = getattr(a, f.name), f.metadata["domain"]
         lo, hi = (float(getattr(a, e[2:].replace("-", "_")) if e[:2] == "--" else e) for e in domain[1:-1].split(", "))
-        if not ((lo < value if domain[0] == "(" else lo <= value) and (value < hi if domain[-1] == ")" else value <= hi)):
+        above, below = lo < value if domain[0] == "(" else lo <= value, value < hi if domain[-1] == ")" else value <= hi
+        if not (above and below):
             fail(f"--{f.name.replace('_', '-')} must be in {domain}, got {value!r}")  # (nan lies in none)
     for bad, message in [  # the flags cannot work together when ...
-        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device), f"--device must be auto, cpu, cuda or cuda:N: {a.device!r}"),
+        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device),
+         f"--device must be auto, cpu, cuda or cuda:N, got {a.device!r}"),
         (a.device[:4] == "cuda" and not torch.cuda.is_available(), f"--device {a.device} but CUDA is not available"),
         (a.seed + a.num_seeds + 99 + a.eval_episodes >= 2**32, f"--seed {a.seed}: the seeds it derives (up to seed + "
          "num-seeds + 100 + eval-episodes) must stay below 2^32, numpy's limit"),
-        ("/" in a.run_name or a.run_name in (".", ".."), f"--run-name must be a folder name, without /: {a.run_name!r}"),
+        ("/" in a.run_name or a.run_name in (".", ".."), f"--run-name must be a folder name, without /: {a.run_name}"),
         (a.eval_only != bool(a.checkpoint), "--eval-only needs --checkpoint PATH, read by it alone (--resume PATH "
          "continues a run)"),
-        (a.eval_only and (a.resume or a.num_seeds > 1), "--eval-only evaluates one checkpoint: no --resume, --num-seeds"),
-        (a.num_seeds > 1 and "{seed}" not in (a.resume or "{seed}"), "--resume of several seeds needs {seed} in its path"),
+        (a.eval_only and (a.resume or a.num_seeds > 1),
+         "--eval-only evaluates one checkpoint: no --resume or --num-seeds"),
+        (a.num_seeds > 1 and "{seed}" not in (a.resume or "{seed}"), "--resume of several seeds needs {seed} in it"),
         (step is not None and a.total_timesteps < step, f"--total-timesteps ({a.total_timesteps}) is below the "
                                                         f"checkpoint's step ({step})"),
-        (step is not None and 0 < a.stop_after_step <= step, f"--stop-after-step ({a.stop_after_step}) is not after the "
-                                                             f"checkpoint's step ({step})"),
-        *[(wanted and not importlib.util.find_spec(package), f"{flag} needs the {package} package: pip install {package}")
-          for wanted, flag, package in ((a.tensorboard, "--tensorboard", "tensorboard"), (a.track, "--track", "wandb"))]]:
+        (step is not None and 0 < a.stop_after_step <= step, f"--stop-after-step ({a.stop_after_step}) is not after "
+                                                             f"the checkpoint's step ({step})"),
+        *[(wanted and not importlib.util.find_spec(package), f"{name} needs the {package} package: pip install "
+           f"{package}") for wanted, name, package in (
+              (a.tensorboard, "--tensorboard", "tensorboard"), (a.track, "--track", "wandb"))]]:
         if bad:
             fail(message)
     if a.total_timesteps == step:
@@ -592,7 +598,7 @@ def save(run, step, updates, agent, buffer, rngs, envs, episode_ended):
                          "action_space": envs[k].action_space.np_random.bit_generator.state},
                  "buffer": {"rows": buffer.data[k, :buffer.size].cpu().clone(), "added": buffer.added}}
         try:
-            temps.append(write(folder / "model.pt", lambda f: torch.save(state, f), run, step, rename=False))
+            temps.append(write(folder / "model.pt", functools.partial(torch.save, state), run, step, rename=False))
         except SystemExit:  # (one seed's write failed: the others' are removed too)
             for tmp in temps:
                 tmp.unlink()
@@ -681,7 +687,7 @@ def run_config(args, device, seed):
 
 
 def evaluate_checkpoint(args, agent, eval_envs):
-    """--eval-only: one checkpoint's deterministic evaluation, its episodes seeded as in its run unless --seed is given."""
+    """--eval-only: a checkpoint's deterministic evaluation, its episodes seeded as in its run (or from --seed)."""
     ckpt = load_checkpoint(args.checkpoint, args, agent.actor.weights[0].shape[1], len(agent.actor.low))
     seeds = [args.seed if args.seed_given else ckpt["seed"]]
     with torch.no_grad():
