@@ -481,14 +481,15 @@ def run_folders(args, seeds, device, step):
                  * (folder / "model.pt").exists())
         if not there.is_dir() or not os.access(there, os.W_OK):
             fail(f"cannot make the run folder {folder}: {there} is " + ("not writable" if there.is_dir() else "a file"))
-    for folder, seed in zip(run.folders, seeds):
+    for folder in run.folders:  # every folder held before any is written
         folder.mkdir(parents=True, exist_ok=True)
         HELD.append(open(folder / ".lock", "a+"))
-        with contextlib.suppress(OSError):  # (held by another process: the file names it)
+        try:
             fcntl.flock(HELD[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)
-            HELD[-1].truncate(0), HELD[-1].write(f"{os.getpid()} {os.uname().nodename}\n"), HELD[-1].flush()
-        if HELD[-1].tell() == 0:
+        except OSError:
             fail(f"{folder} is in use by process {(folder / '.lock').read_text().strip()}: one writer a run folder")
+        HELD[-1].truncate(0), HELD[-1].write(f"{os.getpid()} {os.uname().nodename}\n"), HELD[-1].flush()
+    for folder, seed in zip(run.folders, seeds):
         config, old = run_config(args, device, seed), json.loads((folder / "config.json").read_text()) if step else {}
         rows = [row for row in (folder / "metrics.csv").read_text().splitlines(True)[1:] if row.endswith("\n") and len(
             row.split(",")) == len(COLUMNS) and int(row.split(",")[0]) <= step] if step else []  # (whole, to step)
@@ -546,7 +547,8 @@ def write(path, data, run, step=0, rename=True):
 
 def kept(run):
     """Where the last whole checkpoints are, and the --resume path that goes on (a group's with {seed})."""
-    path = run.folders[0] / "model.pt" if len(run.seeds) == 1 else run_dirs(run.args, ["{seed}"])[0] / "model.pt"
+    path = run_dirs(run.args, ["{seed}"] * len(run.seeds))[0] / "model.pt" if len(run.seeds) > 1 else (
+        run.folders[0] / "model.pt")
     return f"its checkpoints of step {run.step} are whole: continue with --resume {path}" if run.step else (
         "it has no checkpoint yet")
 

@@ -119,24 +119,25 @@ def sgd_agent(module, args):
 def test_every_critic_regresses_y_by_its_mean_squared_error(algo, monkeypatch):
     """Step 3: each critic Q_i of each seed steps along the gradient of (1/|B|) sum_B (y - Q_i(x, u))^2 at the
     buffer's (x, u), y held fixed: the update's step of the critics is the gradient of the sum of these losses
-    over the critics (TD3, DDPG++: Q2 is trained as Q1 is); the logged loss is that sum, mean Q the mean of Q
-    over the critics and the batch."""
+    over the critics (TD3, DDPG++: Q2 is trained as Q1 is); its statistics, by name, each seed's: critic_loss that
+    sum, q_mean the mean of Q over the critics and the batch, and no actor_loss on an update without the actor's."""
     args = algo.parse_args(["--hidden-size", "16"])
     agent, n = sgd_agent(algo, args), 32
     batch = make_batch(algo, n, OBS, ACT)
     y = 5 * torch.randn(2, n, generator=torch.Generator().manual_seed(3))
     monkeypatch.setattr(algo, "td_target", lambda *a, **k: y)
     critic = copy.deepcopy(agent.critic)  # as it was before the step
-    critic_stats, actor_stats = algo.update(agent, batch, False, args, generators(2))
+    stats = algo.update(agent, batch, False, args, generators(2))
     q = critic(batch.obs, batch.actions)
-    assert q.shape == (2, N_CRITICS[algo.ALGO], n) and actor_stats is None
+    assert q.shape == (2, N_CRITICS[algo.ALGO], n) and set(stats) == {"critic_loss", "q_mean"}  # (no actor step)
     losses = ((y[:, None] - q) ** 2).sum(-1) / n  # (seeds, critics)
     grads = torch.autograd.grad(losses.sum(), list(critic.parameters()))
     for before, after, grad in zip(critic.parameters(), agent.critic.parameters(), grads):
         assert (grad.flatten(2).abs().amax(-1) > 0).all()  # every critic of every seed has something to learn
         assert torch.allclose(before - after, grad, rtol=1e-4, atol=1e-6)
-    assert torch.allclose(critic_stats[:, 0], losses.sum(1).detach(), rtol=1e-5)
-    assert torch.allclose(critic_stats[:, 1], q.mean((1, 2)).detach(), rtol=1e-5, atol=1e-7)
+    assert stats["critic_loss"].shape == stats["q_mean"].shape == (2,)
+    assert torch.allclose(stats["critic_loss"], losses.sum(1).detach(), rtol=1e-5)
+    assert torch.allclose(stats["q_mean"], q.mean((1, 2)).detach(), rtol=1e-5, atol=1e-7)
 
 
 # ---------------------------------------------------------------------------------------------

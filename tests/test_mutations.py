@@ -42,13 +42,22 @@ TORCH_SET = CLI + "test_main_sets_torchs_threads_determinism_and_flushes_denorma
 DEFAULT_THREADS = CLI + "test_the_default_threads_are_one_a_seed_and_at_most_the_cores_the_process_may_use"
 MIRRORS = CLI + "test_tensorboard_and_track_mirror_every_finite_scalar_of_each_row_into_each_seeds_run"
 SHORT_RUN = CLI + "test_short_run_writes_config_metrics_and_model"
+STAT_COLUMNS = CLI + "test_each_statistic_update_returns_is_the_mean_of_its_values_in_its_own_column"
+NO_COLUMN = CLI + "test_a_statistic_without_a_column_stops_the_run_in_one_line_naming_it"
+RESUMED = RES + "test_stop_and_resume_equals_an_uninterrupted_run"
+GROUP_RESUMED = SEEDS + "test_a_group_stops_and_resumes_exactly"
+GROUP_SIZE = SEEDS + "test_a_group_resumes_under_another_group_size"
+HELD_ELSEWHERE = SEEDS + "test_a_group_one_of_whose_folders_another_run_holds_is_refused_leaving_every_folder_as_it_was"
+SYNCED = SEEDS + "test_each_file_is_synced_aside_then_renamed_over_its_name_a_groups_checkpoints_all_synced_first"
+GROUP_MEMORY = SEEDS + "test_a_groups_replay_buffers_over_nine_tenths_of_the_available_memory_are_refused"
+NON_FINITE = SEEDS + "test_a_seed_whose_loss_goes_non_finite_stops_the_run_in_one_line_naming_that_seed"
 
 MIN_TARGET = "q_next = torch.min(q1, q2)"
 DONE_TARGET = "gamma * (1 - batch.dones) * q_next"
 STORE = "buffer.add(obs, action, reward, terminated, next_obs)"
 CRITIC_LOSS = "critic_loss = ((q - y[:, None]) ** 2).mean(2).sum(1)"
 ACTOR_STEP = "loss = actor_loss(batch.obs, action, critic)"
-EXPLORATION = "(action + randn(rngs, action.shape[-1]) * noise * actor.scale).clamp(actor.low, actor.high)"
+EXPLORATION = "action = action.clamp(actor.low, actor.high)"
 RATIO = "ratio = torch.exp(logit.min(-1, keepdim=True).values - logit)"
 MUTATIONS = {  # name: (file, original text, broken text, the tests that must catch it, each one test case)
     # Step 2: the target
@@ -149,15 +158,15 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         "ddpgpp.py", "beta_mean = torch.exp((-logit).clamp(max=80)).mean(-1)", "beta_mean = ratio.mean(-1)",
         [FIT, PROP + "test_mean_beta_estimates_the_unit_mean_of_the_density_ratio"]),
     "ddpgpp-propensity-on-raw-actions": (
-        "ddpgpp.py", "propensity_weights(batch.actions / actor.scale, action / actor.scale,",
-        "propensity_weights(batch.actions, action,",
+        "ddpgpp.py", "batch.actions / scale, action / scale,",
+        "batch.actions, action,",
         [IN_UPDATE]),
     "ddpgpp-propensity-l2-flag-ignored": (
         "ddpgpp.py", "args.propensity_l2, args.propensity_steps)", "0.005, args.propensity_steps)",
         [IN_UPDATE]),
     "ddpgpp-ess-without-n": (
-        "ddpgpp.py", "ess = beta_tilde.sum(-1) ** 2 / (beta_tilde.shape[-1] * (beta_tilde ** 2).sum(-1))",
-        "ess = beta_tilde.sum(-1) ** 2 / (beta_tilde ** 2).sum(-1)",
+        "ddpgpp.py", "beta_tilde.sum(-1) ** 2 / (beta_tilde.shape[-1] * (beta_tilde ** 2).sum(-1))",
+        "beta_tilde.sum(-1) ** 2 / (beta_tilde ** 2).sum(-1)",
         [IN_UPDATE]),
     # Many seeds in one process
     "td3-one-minibatch-stream-for-all-seeds": (
@@ -171,34 +180,49 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
     "td3-q-mean-over-all-seeds": (
         "td3.py", "q.detach().mean((1, 2))", "q.detach().mean().expand(len(q))",
         [SEEDS + "test_a_stacked_update_equals_single_seed_updates[td3]", REGRESS + "[td3]"]),
-    # Resume, the run folders' lock, writes that fail, sizing, signals, a seed gone non-finite
+    # Resume (networks, Adam, random streams and the buffer's rows and count from model.pt), the run folders' lock,
+    # writes (aside, synced, renamed; one that fails), sizing, signals, a seed gone non-finite
     "ddpgpp-resume-without-the-random-stream": (
         "ddpgpp.py", 'rngs[k].set_state(ckpt["rng"]["torch"])', "rngs[k].get_state()",
-        [RES + "test_stop_and_resume_equals_an_uninterrupted_run[ddpgpp]"]),
+        [RESUMED + "[ddpgpp]", GROUP_RESUMED]),
     "ddpgpp-resume-with-a-fresh-adam": (
-        "ddpgpp.py", 'opt.load_state_dict({**opt.state_dict(), "state": stacked([c[name] for c in self.loaded])})',
+        "ddpgpp.py", 'opt.load_state_dict({**opt.state_dict(), "state": stacked([c[name] for c in loaded])})',
         "opt.state_dict()",
-        [RES + "test_stop_and_resume_equals_an_uninterrupted_run[ddpgpp]",
-         RES + "test_resume_restores_exactly_what_was_saved"]),
-    "ddpg-no-refill": (
-        "ddpg.py", "update_after = args.learning_starts + start_step - buffer.added",
-        "update_after = args.learning_starts",
-        [RES + "test_resume_without_a_buffer_refills_it_before_the_next_update"]),
+        [RESUMED + "[ddpgpp]", RES + "test_resume_restores_exactly_what_was_saved", GROUP_RESUMED]),
+    "ddpgpp-buffer-rows-restored-into-the-first-seed": (
+        "ddpgpp.py", 'buffer.data[k, :len(ckpt["buffer"]["rows"])]', 'buffer.data[0, :len(ckpt["buffer"]["rows"])]',
+        [GROUP_RESUMED]),
+    "td3-resume-without-the-random-streams": (
+        "td3.py", 'rngs[k].set_state(ckpt["rng"]["torch"])', "rngs[k].get_state()",
+        [GROUP_SIZE]),
+    "td3-resume-without-the-buffer-rows": (
+        "td3.py", 'buffer.data[k, :len(ckpt["buffer"]["rows"])] = ckpt["buffer"]["rows"].to(buffer.data.device)',
+        "pass",
+        [GROUP_SIZE]),
+    "td3-resume-without-the-buffer-count": (
+        "td3.py", 'buffer.added = loaded[0]["buffer"]["added"]', "buffer.added = 0",
+        [GROUP_SIZE]),
     "td3-no-lock": (
-        "td3.py", "fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)", "f.seek(0)",
-        [RES + "test_a_run_folder_has_one_writer_at_a_time"]),
+        "td3.py", "fcntl.flock(HELD[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)", "HELD[-1].seek(0)",
+        [RES + "test_a_run_folder_has_one_writer_at_a_time", HELD_ELSEWHERE + "[new]", HELD_ELSEWHERE + "[resume]"]),
+    "td3-write-unsynced": (
+        "td3.py", "f.flush(), os.fsync(f.fileno())", "f.flush()",
+        [SYNCED]),
+    "td3-write-in-place": (
+        "td3.py", 'tmp = Path(f"{path}.tmp")', "tmp = Path(path)",
+        [SYNCED]),
     "ddpgpp-failed-write-leaves-its-file": (
         "ddpgpp.py", "tmp.unlink(missing_ok=True)", "tmp.exists()",
         [RESOURCES + "test_a_failed_checkpoint_stops_the_run_at_once_leaving_no_file_that_no_checkpoint_names[800]"]),
     "td3-memory-unchecked": (
-        "td3.py", "memory > MARGIN * min(free.values())", "memory > 10 * min(free.values())",
-        [RESOURCES + "test_the_free_memory_is_the_lowest_of_the_host_and_every_cgroup_limit_above_the_process"]),
+        "td3.py", "if free and need > 0.9 * free:", "if free and need > 10 * free:",
+        [GROUP_MEMORY]),
     "ddpgpp-sigterm-not-caught": (
         "ddpgpp.py", "for s in (signal.SIGINT, signal.SIGTERM)}", "for s in (signal.SIGINT,)}",
         [RES + "test_a_signal_leaves_a_checkpoint_and_a_valid_csv[15]"]),
-    "ddpg-a-non-finite-seed-ends-the-group": (
-        "ddpg.py", "        if not alive.any():\n            fail(", "        if not alive.all():\n            fail(",
-        [SEEDS + "test_a_seed_whose_loss_goes_non_finite_ends_alone"]),
+    "ddpg-non-finite-names-the-first-seed": (
+        "ddpg.py", 'fail(f"seed {run.seeds[k]}: non-finite', 'fail(f"seed {run.seeds[0]}: non-finite',
+        [NON_FINITE]),
     # Step 6, and the networks and their initialisation
     "ddpg-soft-update-under-autograd": (
         "ddpg.py", "@torch.no_grad()  # else each in-place step is recorded by autograd", "#",
@@ -212,8 +236,8 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         "return (torch.tanh(mlp(self.weights, self.biases, obs)) + 1) * self.scale",
         [ALG + "test_actor_maps_into_the_action_bounds[ddpg]"]),
     "td3-target-actor-not-a-copy": (
-        "td3.py", "(copy.deepcopy(net).requires_grad_(False) for net in (actor, critic))",
-        "(copy.deepcopy(net).requires_grad_(False) for net in "
+        "td3.py", "(copy.deepcopy(m).requires_grad_(False) for m in (actor, critic))",
+        "(copy.deepcopy(m).requires_grad_(False) for m in "
         "(Actor(obs_dim, act_dim, args.hidden_size, low, high, rngs), critic))",
         [INIT + "[td3]"]),
     "ddpg-critic-adam-at-a-fixed-rate": (
@@ -243,24 +267,25 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         "td3.py", "randn(rngs, action.shape[-1]) * noise * actor.scale", "randn(rngs, action.shape[-1]) * noise",
         [EXPLORE + "[td3]"]),
     "ddpg-exploration-unclipped": (
-        "ddpg.py", EXPLORATION, "action + randn(rngs, action.shape[-1]) * noise * actor.scale",
+        "ddpg.py", EXPLORATION, "action = action",
         [EXPLORE + "[ddpg]"]),
     "td3-exploration-noise-of-ddpgpp": (
         "td3.py", "exploration_noise: float = flag(0.1,", "exploration_noise: float = flag(0.2,",
         [DEFAULTS + "[td3]", BURN_IN + "[td3]"]),
     "ddpg-loop-explores-at-a-fixed-noise": (
-        "ddpg.py", "action = act(policy, obs, args.exploration_noise, rngs)", "action = act(policy, obs, 0.2, rngs)",
+        "ddpg.py", "action = act(agent.actor, obs, args.exploration_noise, rngs)",
+        "action = act(agent.actor, obs, 0.2, rngs)",
         [BURN_IN + "[ddpg]"]),
     "ddpgpp-burn-in-from-the-policy": (
         "ddpgpp.py", "action = np.stack([env.action_space.sample() for env in envs])",
-        "action = act(policy, obs, args.exploration_noise, rngs)",
+        "action = act(agent.actor, obs, args.exploration_noise, rngs)",
         [BURN_IN + "[ddpgpp]"]),
     "td3-burn-in-one-step-short": (
         "td3.py", "if step <= args.learning_starts:", "if step < args.learning_starts:",
         [BURN_IN + "[td3]"]),
     # Evaluation
     "ddpg-eval-episodes-unseeded": (
-        "ddpg.py", "obs[k] = env.reset(seed=seeds[k] + 100 + len(returns[k]))[0]", "obs[k] = env.reset()[0]",
+        "ddpg.py", "obs[k] = envs[k].reset(seed=seeds[k] + 100 + len(returns[k]))[0]", "obs[k] = envs[k].reset()[0]",
         [EVAL + "[ddpg]"]),
     "td3-eval-seeded-with-the-seed": (
         "td3.py", "env.reset(seed=seed + 100)[0] for env, seed in zip(envs, seeds)",
@@ -284,16 +309,24 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         "ddpgpp.py", '"discount factor", "[0, 1)")', '"discount factor", "[0, 1]")',
         [CLI + "test_a_value_past_a_meaningful_end_is_refused[ddpgpp-gamma-1]"]),
     "td3-help-without-domains": (
-        "td3.py", 'help = f.metadata["help"] + f" (in {domain})" * bool(domain)', 'help = f.metadata["help"]',
+        "td3.py", "{f.metadata['help']}{domain} (default", "{f.metadata['help']} (default",
         [CLI + "test_help_lists_every_flag_with_its_help_default_and_domain[td3]"]),
-    # What a run logs, sets in torch and records: the training-return columns, threads, determinism, denormals,
-    # the tensorboard and W&B mirrors of the rows, config.json's versions and CPU
+    # What a run logs, sets in torch and records: update's statistics each under its own column, the training-return
+    # columns, threads, determinism, denormals, the tensorboard and W&B mirrors of the rows, config.json's versions
+    # and CPU
+    "td3-statistics-under-other-columns": (
+        "td3.py", "**{key: v[k] for key, v in means.items()},",
+        "**dict(zip(sorted(means), [v[k] for v in means.values()])),",
+        [STAT_COLUMNS + "[td3]"]),
+    "td3-statistic-without-a-column-dropped": (
+        "td3.py", "if set(means) - set(COLUMNS):", "if False:",
+        [NO_COLUMN + "[td3]"]),
     "ddpg-train-return-summed": (
         "ddpg.py", "[*np.mean(episodes[k], 0), len(episodes[k])]", "[*np.sum(episodes[k], 0), len(episodes[k])]",
         [TRAIN_COLUMNS + "[ddpg]"]),
     "td3-train-episodes-never-cleared": (
-        "td3.py", "                episodes, sums, counts = [[] for _ in seeds], [0, 0], [0, 0]",
-        "                sums, counts = [0, 0], [0, 0]",
+        "td3.py", "                episodes, sums, counts = [[] for _ in seeds], {}, {}",
+        "                sums, counts = {}, {}",
         [TRAIN_COLUMNS + "[td3]"]),
     "td3-threads-flag-ignored": (
         "td3.py", "torch.set_num_threads(args.threads or min(args.num_seeds, cores))",
@@ -310,16 +343,16 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         "ddpgpp.py", "torch.set_flush_denormal(True)", "torch.set_flush_denormal(False)",
         [TORCH_SET + "[ddpgpp]", DEFAULT_THREADS + "[ddpgpp-1-seed-4-cores]"]),
     "td3-tensorboard-rows-all-to-the-first-seeds-writer": (
-        "td3.py", "for writer in self.writers[k:k + 1]:", "for writer in self.writers[:1]:",
+        "td3.py", "[writers[k].add_scalar(key, v, step)", "[writers[0].add_scalar(key, v, step)",
         [MIRRORS + "[td3]"]),
     "td3-tensorboard-writer-left-open": (
-        "td3.py", "writer.close()", "writer.flush()",
+        "td3.py", "closers += [writer.close for writer in writers]", "closers += [writer.flush for writer in writers]",
         [MIRRORS + "[td3]"]),
     "ddpgpp-wandb-log-without-its-step": (
-        "ddpgpp.py", "tracker.log(scalars, step=step)", "tracker.log(scalars)",
+        "ddpgpp.py", "tracked[k].log(row, step=step)", "tracked[k].log(row)",
         [MIRRORS + "[ddpgpp]"]),
     "ddpgpp-wandb-run-left-unfinished": (
-        "ddpgpp.py", "tracker.finish()", "pass",
+        "ddpgpp.py", "closers += [tracker.finish for tracker in tracked]", "closers += []",
         [MIRRORS + "[ddpgpp]"]),
     "ddpg-config-without-mujoco": (
         "ddpg.py", 'for p in ("torch", "gymnasium", "mujoco", "numpy")}', 'for p in ("torch", "gymnasium", "numpy")}',

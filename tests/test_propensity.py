@@ -200,12 +200,17 @@ def test_fit_runs_on_the_meta_device(ddpgpp):
     assert beta.shape == (3, N) and accuracy.shape == (3,) and beta_mean.shape == (3,)
 
 
+# The stub fit's statistics and those of its weights beta~ = (1, 0, 0, 0), (1, 1, 0.5, 0.5), as update names them
+FIT_STATISTICS = {"propensity_accuracy": [0.6, 0.7], "beta_mean": [1.5, 2.5], "beta_tilde_mean": [0.25, 0.75],
+                  "ess": [0.25, 0.9]}
+
+
 def test_update_fits_on_actions_over_the_action_scale_and_logs_the_fits_statistics(ddpgpp, monkeypatch):
     """Step 4 in update: the classifier is given the buffer's actions u / scale and the actor's mu(x) / scale at the
     same states (scale = (high - low) / 2, the README's features), --propensity-l2 and --propensity-steps; the
-    actor's loss is -mean(beta~ min(Q1, Q2)) with the beta~ it returns; the row logged holds that loss, the fit's
-    accuracy and mean raw beta, the mean of beta~ and its effective sample size (sum beta~)^2 / (n sum beta~^2):
-    by hand 1 / 4 for weights (1, 0, 0, 0), 9 / 10 for (1, 1, 0.5, 0.5)."""
+    actor's loss is -mean(beta~ min(Q1, Q2)) with the beta~ it returns; its statistics, by name, hold that loss
+    (actor_loss), the fit's accuracy and mean raw beta, the mean of beta~ and its effective sample size
+    (sum beta~)^2 / (n sum beta~^2): by hand 1 / 4 for weights (1, 0, 0, 0), 9 / 10 for (1, 1, 0.5, 0.5)."""
     args = ddpgpp.parse_args(["--propensity", "--hidden-size", "16", "--propensity-l2", "0.02",
                               "--propensity-steps", "3"])
     agent = ddpgpp.make_agent(args, 3, 2, np.array([-2.0, 0.0]), np.array([2.0, 1.0]), generators(2))
@@ -215,15 +220,17 @@ def test_update_fits_on_actions_over_the_action_scale_and_logs_the_fits_statisti
 
     def stub(*a, **k):
         calls.append(inspect.signature(real).bind(*a, **k).arguments)
-        return beta, torch.tensor([0.6, 0.7]), torch.tensor([1.5, 2.5])
+        return beta, *(torch.tensor(FIT_STATISTICS[name]) for name in ("propensity_accuracy", "beta_mean"))
 
     monkeypatch.setattr(ddpgpp, "propensity_weights", stub)
     mu = agent.actor(batch.obs).detach()
-    _, stats = ddpgpp.update(agent, batch, True, args, generators(2))
+    stats = ddpgpp.update(agent, batch, True, args, generators(2))
     [call] = calls
     assert torch.allclose(call["buffer_actions"], batch.actions / scale)
     assert torch.allclose(call["policy_actions"], mu / scale)
     assert (call["l2"], call["steps"]) == (0.02, 3)
     loss = -(beta * agent.critic(batch.obs, mu).min(1).values).mean(-1)  # the critics after their step, as update's
-    assert torch.allclose(stats[:, 0], loss.detach(), rtol=1e-5)
-    assert torch.allclose(stats[:, 1:], torch.tensor([[0.6, 1.5, 0.25, 0.25], [0.7, 2.5, 0.75, 0.9]]))
+    assert set(stats) == {"critic_loss", "q_mean", "actor_loss", *FIT_STATISTICS}
+    assert torch.allclose(stats["actor_loss"], loss.detach(), rtol=1e-5)
+    for name, want in FIT_STATISTICS.items():
+        assert torch.allclose(stats[name], torch.tensor(want)), name

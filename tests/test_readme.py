@@ -1,7 +1,7 @@
-"""The README's numbers that the repository itself determines, each checked against its source, so that none goes
-stale silently: the files' sizes, the mutation check's count, the fast suite's count, and every committed page
-reachable from the README in at most two links. (The results table is plot.py's, checked in test_plot.py; the diff
-counts in test_cli.py.)"""
+"""The README's and docs' numbers that the repository itself determines, each checked against its source, so that
+none goes stale silently: the files' sizes, the mutation check's count, the fast suite's count, the count of committed
+policies, and every committed page reachable from the README in at most two links; and no committed text names a
+machine's own folders. (The results table is plot.py's, checked in test_plot.py; the diff counts in test_cli.py.)"""
 import re
 import sys
 
@@ -9,6 +9,7 @@ from algo_helpers import run_child
 from conftest import ROOT
 
 README = " ".join((ROOT / "README.md").read_text().split())
+TESTING = " ".join((ROOT / "docs" / "testing.md").read_text().split())
 
 
 def links(page):
@@ -33,6 +34,16 @@ def test_the_readmes_file_sizes_are_the_files():
 def test_the_readmes_mutation_count_is_the_checks():
     from test_mutations import MUTATIONS
     assert f"breaks the files {len(MUTATIONS)} ways" in README
+    assert f"breaks the files {len(MUTATIONS)} ways" in TESTING
+
+
+def test_the_count_of_committed_policies_is_the_repositorys():
+    """docs/testing.md's count of the policies in results/policies is the number of .pt files git tracks there."""
+    said = re.search(r"`results/policies` holds (\d+) committed policies", TESTING)
+    assert said, "docs/testing.md no longer gives the count of committed policies in the sentence this test reads"
+    listed = run_child(["git", "ls-files", "-z", "results/policies/*.pt"], 60, cwd=ROOT)
+    assert listed.returncode == 0, listed.stderr
+    assert int(said[1]) == len(list(filter(None, listed.stdout.split("\0"))))
 
 
 def test_the_readmes_fast_suite_count_is_what_pytest_collects():
@@ -48,3 +59,33 @@ def test_every_committed_page_is_reachable_from_the_readme_in_two_links():
     first = links(ROOT / "README.md")
     second = set().union(*(links(p) for p in first if p.suffix == ".md" and p.is_file()))
     assert sorted(str(p.relative_to(ROOT)) for p in pages - first - second) == []
+
+
+# An absolute folder of a home, a temp or a work area: /home/..., /Users/..., /root/..., /tmp/..., /var/tmp/...,
+# /private/tmp/..., /work/..., /workspace/..., /scratch/... (the folder alone too, e.g. "copied to /tmp"), where
+# nothing path-like or URL-like comes just before it (so https://host/tmp/..., ./tmp, $HOME/tmp, <dir>/work pass).
+MACHINE_FOLDER = re.compile(r"(?<![\w.~/$}>])/(?:home|Users|root|(?:var/|private/)?tmp|work(?:space)?|scratch)"
+                            r"(?![\w-]|\.\w)")
+
+
+def test_no_committed_text_names_a_machines_home_temp_or_work_folder():
+    """Committed text outside tests/ (every file `git ls-files` lists, binary files left out: a NUL byte in its first
+    8 KiB) names no absolute home, temp or work folder of a machine: no /home/..., /Users/..., /root/..., /tmp/...,
+    /var/tmp/..., /private/tmp/..., /work/..., /workspace/... or /scratch/..., nor such a folder alone. A note gives
+    its paths relative to a folder it names (`$SWEEP/runs`, `$CHECKOUT`). Not flagged: system paths the code reads
+    or writes (/proc/..., /sys/fs/cgroup, /dev/null, /usr/bin/env), URLs and relative paths (./tmp, $HOME/tmp).
+    tests/ is left out: its fixtures and its own checks (this one) name such folders on purpose."""
+    listed = run_child(["git", "ls-files", "-z"], 60, cwd=ROOT)
+    assert listed.returncode == 0, listed.stderr
+    found = []
+    for name in filter(None, listed.stdout.split("\0")):
+        path = ROOT / name
+        if name.startswith("tests/") or not path.is_file():
+            continue
+        data = path.read_bytes()
+        if b"\0" in data[:8192]:
+            continue
+        for number, line in enumerate(data.decode("utf-8", "replace").splitlines(), 1):
+            if MACHINE_FOLDER.search(line):
+                found.append(f"{name}:{number}: {line.strip()[:100]}")
+    assert not found, f"{len(found)} committed lines name a machine's folder:\n" + "\n".join(found[:60])

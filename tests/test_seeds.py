@@ -1,13 +1,18 @@
 """--num-seeds K: K seeds trained in lockstep in one process are K independent experiments. One stacked
 update equals K single-seed updates; nothing of one seed reaches another; a seed inside a group starts
-and draws as it does alone; a group stops, resumes (also under another K) and refuses foreign checkpoints;
-a seed whose numbers go non-finite ends alone."""
+and draws as it does alone; a group stops, resumes (also under another K) and refuses foreign checkpoints
+and folders another run holds; its files are written aside, synced and renamed, a group's checkpoints
+together; the replay buffers of all its seeds must fit the memory available; a seed whose numbers go
+non-finite stops the group in one line naming it."""
+import re
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
-from algo_helpers import FAST, generators, load_ckpt, read_metrics, run_main
-from test_resilience import resume_and_save, rows, same_state
+from algo_helpers import FAST, error_of, load_ckpt, read_metrics, run_main
+from test_resilience import STATE, folder_bytes, resume_and_save, rows, same_state
 
 OBS, ACT, BATCH, SEEDS = 5, 2, 64, [4, 5, 6]
 VARIANTS = {"ddpg": ("ddpg", []), "td3": ("td3", []), "ddpgpp": ("ddpgpp", []),
@@ -52,7 +57,7 @@ def seed_state(agent, k):
 
 def updates(module, agent, batch, args, rngs, n=4):
     """n updates on the same minibatch, the actor on every second one (and on every one where the file
-    says so); their per-seed statistics."""
+    says so); their per-seed statistics, a dict by name each."""
     return [module.update(agent, batch, i % 2 == 1 or args.policy_frequency == 1, args, rngs) for i in range(n)]
 
 
@@ -68,7 +73,7 @@ def test_a_stacked_update_equals_single_seed_updates(variant):
     cases = [("cpu", torch.float64, 1e-6)] + ([("cuda", torch.float64, 1e-6), ("cuda", torch.float32, 1e-4)]
                                               if torch.cuda.is_available() else [])
     for device, dtype, tol in cases:
-        def agent_on(seeds):  # agent_of's networks moved to the device (Adam's state is made there), its generators too
+        def agent_on(seeds, device=device, dtype=dtype):  # agent_of's networks, and the generators, on the device
             agent, _ = agent_of(module, args, seeds, dtype)
             for net in agent[:4]:
                 net.to(device)
@@ -85,9 +90,13 @@ def test_a_stacked_update_equals_single_seed_updates(variant):
             assert all(v.device.type == device for v in got.values() if v.dim()), device
             for key in want:
                 assert (got[key] - want[key]).norm() <= tol * want[key].norm() + 1e-30, (device, dtype, key)
-            for (c1, a1), (c2, a2) in zip(group_stats, alone_stats):
-                assert torch.allclose(c1[k], c2[0], rtol=tol) and (a1 is None) == (a2 is None), (device, dtype)
-                assert a1 is None or torch.allclose(a1[k], a2[0], rtol=tol, atol=1e-9 if tol < 1e-5 else 1e-6)
+            for stats, alone in zip(group_stats, alone_stats):
+                assert stats.keys() == alone.keys() >= {"critic_loss", "q_mean"}, (device, dtype)
+                assert all(v.shape == (len(SEEDS),) and v.device.type == device for v in stats.values())
+                for key in stats:
+                    assert torch.allclose(stats[key][k], alone[key][0], rtol=tol, atol=1e-9 if tol < 1e-5 else 1e-6), \
+                        (device, dtype, key)
+            assert any("actor_loss" in stats for stats in group_stats)  # (the actor's statistics compared too)
 
 
 def test_changing_one_seeds_minibatch_changes_no_other_seed(variant):
@@ -106,10 +115,9 @@ def test_changing_one_seeds_minibatch_changes_no_other_seed(variant):
     for k in range(len(SEEDS)):
         same = all(torch.equal(state_a[k][key], state_b[k][key]) for key in state_a[k] if ".step" not in key)
         assert same == (k != 1), k
-    for (ca, aa), (cb, ab) in zip(stats_a, stats_b):
-        assert torch.equal(ca[[0, 2]], cb[[0, 2]]) and not torch.equal(ca[1], cb[1])
-        if aa is not None:
-            assert torch.equal(aa[[0, 2]], ab[[0, 2]])
+    for a, b in zip(stats_a, stats_b):
+        assert a.keys() == b.keys() and not torch.equal(a["critic_loss"][1], b["critic_loss"][1])
+        assert all(torch.equal(a[key][[0, 2]], b[key][[0, 2]]) for key in a), a.keys()
 
 
 def test_propensity_fit_of_a_stack_is_each_seeds_own_fit(ddpgpp):
@@ -219,42 +227,47 @@ RESUME = ["--env", "Pendulum-v1", "--hidden-size", "32", "--batch-size", "32", "
           "--eval-every", "400", "--eval-episodes", "2", "--log-every", "200", "--threads", "1"]
 
 
+def group_argv(tmp_path, name, *argv):
+    """RESUME's flags for a run named `name` under tmp_path, then argv."""
+    return [str(a) for a in [*RESUME, "--output-dir", tmp_path, "--run-name", name, *argv]]
+
+
 def group_run(module, tmp_path, name, *argv):
-    return module.main([str(a) for a in [*RESUME, "--output-dir", tmp_path, "--run-name", name, *argv]])
+    return module.main(group_argv(tmp_path, name, *argv))
 
 
 def test_a_group_stops_and_resumes_exactly(ddpgpp, tmp_path):
-    """A group of 2 stopped at an episode boundary and resumed as a group: the same metrics.csv of each
-    seed as an uninterrupted group run, and the same final networks."""
+    """A group of 2 stopped at an episode boundary and resumed as a group by --resume PATH alone (its
+    checkpoints' flags): the same metrics.csv of each seed as an uninterrupted group run, and the same final
+    networks, optimizers, random streams and buffer."""
     group_run(ddpgpp, tmp_path, "whole__s{seed}", "--total-timesteps", 1400, "--num-seeds", 2, "--propensity")
     group_run(ddpgpp, tmp_path, "split__s{seed}", "--total-timesteps", 1400, "--num-seeds", 2, "--propensity",
               "--stop-after-step", 1000)
-    ddpgpp.main([str(a) for a in [*RESUME, "--total-timesteps", 1400, "--num-seeds", 2, "--propensity",
-                                   "--resume", tmp_path / "split__s{seed}" / "model.pt"]])
+    ddpgpp.main(["--resume", str(tmp_path / "split__s{seed}" / "model.pt")])
     for seed in (1, 2):
         assert rows(tmp_path / f"split__s{seed}" / "metrics.csv") == rows(tmp_path / f"whole__s{seed}" / "metrics.csv")
         whole, split = (load_ckpt(tmp_path / f"{n}__s{seed}" / "model.pt") for n in ("whole", "split"))
-        for key in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt", "step", "updates"):
+        for key in STATE:
             assert same_state(whole[key], split[key]), (seed, key)
 
 
 def test_a_group_resumes_under_another_group_size(td3, tmp_path):
-    """A group of 2 stopped at step 700 resumes as two single runs, and two single runs stopped at one step
-    resume as a group: each seed gets back exactly its networks, optimizers, random streams and buffer
-    (resumed and saved again at once, with no step between)."""
+    """A group of 2 stopped at step 700 resumes as two single runs (one by its own path, the other picked
+    from the group's {seed} path by --seed and --num-seeds 1), and two single runs stopped at one step resume
+    as a group (--num-seeds 2), by --resume and nothing else of their flags: each seed gets back exactly its
+    networks, optimizers, random streams, buffer rows and count (resumed and saved again at once, with no
+    step between)."""
     group_run(td3, tmp_path, "g__s{seed}", "--total-timesteps", 1000, "--num-seeds", 2, "--stop-after-step", 700)
     for seed in (1, 2):
         group_run(td3, tmp_path, f"one{seed}", "--total-timesteps", 1000, "--seed", seed, "--stop-after-step", 700)
     saved = {path: load_ckpt(path) for path in tmp_path.glob("*/model.pt")}
-    for seed in (1, 2):  # the group, one seed at a time
-        resume_and_save(td3, *RESUME, "--total-timesteps", 1000, "--seed", seed,
-                        "--resume", tmp_path / f"g__s{seed}" / "model.pt")
-    resume_and_save(td3, *RESUME, "--total-timesteps", 1000, "--num-seeds", 2,
-                    "--resume", tmp_path / "one{seed}" / "model.pt")
+    resume_and_save(td3, "--resume", tmp_path / "g__s1" / "model.pt")  # the group, one seed at a time
+    resume_and_save(td3, "--seed", 2, "--num-seeds", 1, "--resume", tmp_path / "g__s{seed}" / "model.pt")
+    resume_and_save(td3, "--num-seeds", 2, "--resume", tmp_path / "one{seed}" / "model.pt")
+    assert all(0 < len(ckpt["buffer"]["rows"]) == ckpt["buffer"]["added"] == 700 for ckpt in saved.values())
     for path, before in saved.items():
         after = load_ckpt(path)
-        for key in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt", "rng", "buffer",
-                    "step", "updates"):
+        for key in STATE:
             assert same_state(before[key], after[key]), (path, key)
     assert not same_state(saved[tmp_path / "g__s1" / "model.pt"]["actor"],
                           saved[tmp_path / "g__s2" / "model.pt"]["actor"])
@@ -269,35 +282,30 @@ def group_checkpoints(tmp_path_factory):
     return tmp / "g__s{seed}" / "model.pt"
 
 
-@pytest.mark.parametrize("case, flags, words", [
-    ("other-file", ["--file", "td3"], ["algo 'ddpgpp'", "'td3'"]),
-    ("other-env", ["--env", "MountainCarContinuous-v0"],
-     ["env 'Pendulum-v1', this run has 'MountainCarContinuous-v0'"]),
-    ("other-size", ["--hidden-size", "16"], ["hidden_size 32, this run has 16"]),
-    ("more-seeds", ["--num-seeds", "3"], ["g__s3", "does not exist"]),
-    ("other-seeds", ["--seed", "2"], ["g__s3", "does not exist"]),
-    ("no-seed-in-path", ["--resume-plain"], ["{seed}"]),
+@pytest.mark.parametrize("case, file, flags, words", [
+    ("other-file", "td3", [], ["checkpoint", "is for algo 'ddpgpp', this run has 'td3'"]),
+    ("other-env", "ddpgpp", ["--env", "MountainCarContinuous-v0"],
+     ["--env 'MountainCarContinuous-v0' is not its checkpoint's 'Pendulum-v1'", "--num-seeds"]),
+    ("other-size", "ddpgpp", ["--hidden-size", "16"], ["--hidden-size 16 is not its checkpoint's 32"]),
+    ("other-gamma", "ddpgpp", ["--gamma", "0.9"], ["--gamma 0.9 is not its checkpoint's 0.99"]),
+    ("more-seeds", "ddpgpp", ["--num-seeds", "3"], ["cannot read checkpoint", "g__s3"]),
+    ("other-seeds", "ddpgpp", ["--seed", "2"], ["cannot read checkpoint", "g__s3"]),
+    ("no-seed-in-path", "ddpgpp", ["--num-seeds", "2"], ["--resume of several seeds needs {seed}"]),
 ])
-def test_a_groups_checkpoints_are_refused_by_another_run(group_checkpoints, ddpg, td3, ddpgpp, case, flags, words,
-                                                         tmp_path):
-    """Resuming a group's checkpoints with another file, env, network size or seed count: one line, and
-    the group's folders as they were."""
-    modules = {"ddpg": ddpg, "td3": td3, "ddpgpp": ddpgpp}
-    module = modules[flags[1]] if flags[0] == "--file" else ddpgpp
-    argv = [*RESUME, "--total-timesteps", "800", "--num-seeds", "2", "--resume", str(group_checkpoints)]
-    if flags[0] == "--resume-plain":
-        argv[argv.index("--resume") + 1] = str(group_checkpoints).replace("{seed}", "1")
-    elif flags[0] != "--file":
-        argv = [*argv, *flags]
+def test_a_groups_checkpoints_are_refused_by_another_run(group_checkpoints, request, case, file, flags, words):
+    """Resuming a group's checkpoints with another file, or with a flag beside --resume that differs from the
+    checkpoints' and is not one a resume may change (env, network size, gamma), or with seeds the group lacks, or
+    several seeds from a path without {seed}: one line, naming what differs, and the group's folders as they
+    were."""
+    module = request.getfixturevalue(file)
+    path = str(group_checkpoints).replace("{seed}", "1") if case == "no-seed-in-path" else str(group_checkpoints)
     folders = [group_checkpoints.parent.parent / f"g__s{s}" for s in (1, 2)]
-    before = [{p.name: p.read_bytes() for p in f.iterdir() if p.is_file()} for f in folders]
-    with pytest.raises(SystemExit) as exit:
-        module.main(argv)
-    message = exit.value.code
+    before = [folder_bytes(folder) for folder in folders]
+    message = error_of(module, ["--resume", path, *flags])
     assert isinstance(message, str) and "\n" not in message and message.startswith(f"{module.ALGO}.py: error: ")
     for word in words:
         assert word in message, (word, message)
-    assert [{p.name: p.read_bytes() for p in f.iterdir() if p.is_file()} for f in folders] == before
+    assert [folder_bytes(folder) for folder in folders] == before
 
 
 def test_checkpoints_at_different_steps_are_refused_as_a_group(td3, tmp_path):
@@ -309,10 +317,81 @@ def test_checkpoints_at_different_steps_are_refused_as_a_group(td3, tmp_path):
     assert all(words in exit.value.code for words in ("different steps", "seed 1: 400", "seed 2: 600"))
 
 
-def test_a_seed_whose_loss_goes_non_finite_ends_alone(ddpg, tmp_path, monkeypatch):
-    """NaN targets for seed 2 only, from the 301st update on: seed 2 ends at the next row, its error.txt and
-    the final message naming the steps and the quantity, its last good checkpoint kept; seeds 1 and 3
-    train to the end and write their final checkpoints; the run then exits with status 1."""
+def snapshot(folders):
+    """Every file below each folder as bytes, but the .lock files (which a refused run may take and let go of)."""
+    return [{name: data for name, data in folder_bytes(folder).items() if name != ".lock"} for folder in folders]
+
+
+@pytest.mark.parametrize("case", ["new", "resume"])
+def test_a_group_one_of_whose_folders_another_run_holds_is_refused_leaving_every_folder_as_it_was(td3, tmp_path,
+                                                                                                  case):
+    """A group of 2 whose second folder's .lock another process holds (here the test, as a run holds it: flock'ed,
+    its pid and host in the file), started anew or as the --resume of its stopped checkpoints: refused in one line
+    naming that folder and its holder, before the group writes or changes a file in either folder (but .lock); once
+    the holder lets go, the same command goes through (a refused new run left no run there to refuse it)."""
+    import fcntl
+    stop = ["--total-timesteps", 800, "--num-seeds", 2, "--stop-after-step", 400]
+    folders = [tmp_path / f"g__s{s}" for s in (1, 2)]
+    if case == "resume":
+        group_run(td3, tmp_path, "g__s{seed}", *stop)
+    argv = ["--resume", str(tmp_path / "g__s{seed}" / "model.pt"), "--stop-after-step", "600"] if case == "resume" \
+        else group_argv(tmp_path, "g__s{seed}", *stop)
+    folders[1].mkdir(exist_ok=True)
+    with open(folders[1] / ".lock", "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        lock.truncate(0), lock.write("4242 elsewhere\n"), lock.flush()
+        before = snapshot(folders)
+        message = error_of(td3, argv)
+        assert message.startswith("td3.py: error: ") and "\n" not in message
+        assert f"{folders[1]} is in use by process 4242 elsewhere" in message
+        assert snapshot(folders) == before
+    assert td3.main(argv)["step"] == {"new": 400, "resume": 600}[case]
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="names a synced file by its /proc/self/fd link")
+def test_each_file_is_synced_aside_then_renamed_over_its_name_a_groups_checkpoints_all_synced_first(td3, tmp_path,
+                                                                                                   monkeypatch):
+    """Every file a group run writes in its folders (config.json, metrics.csv, model.pt) is written into NAME.tmp,
+    synced (os.fsync), then renamed over NAME (os.replace), never written in place; at each checkpoint every seed's
+    model.pt.tmp is synced before any seed's model.pt is replaced, so that a kill leaves each seed a whole
+    checkpoint, all of one step."""
+    import os
+    events, real_fsync, real_replace = [], os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("sync", os.readlink(f"/proc/self/fd/{fd}")))
+        return real_fsync(fd)
+
+    def replace(src, dst, **kwargs):
+        events.append(("replace", str(src), str(dst)))
+        return real_replace(src, dst, **kwargs)
+    monkeypatch.setattr(td3.os, "fsync", fsync)
+    monkeypatch.setattr(td3.os, "replace", replace)
+    group_run(td3, tmp_path, "g__s{seed}", "--total-timesteps", 400, "--num-seeds", 2, "--checkpoint-every", 200)
+    monkeypatch.undo()
+    events = [e for e in events if e[1].startswith(str(tmp_path))]
+    synced = set()
+    for kind, src, *dst in events:  # each rename of a file synced since it was last renamed, into NAME from NAME.tmp
+        if kind == "sync":
+            synced.add(src)
+        else:
+            assert src in synced and src == dst[0] + ".tmp", (src, dst)
+            synced.remove(src)
+    folders = [tmp_path / f"g__s{s}" for s in (1, 2)]
+    written = {(Path(dst[0]).parent, Path(dst[0]).name) for kind, _, *dst in events if kind == "replace"}
+    assert written == {(f, name) for f in folders for name in ("config.json", "metrics.csv", "model.pt")}
+    models = [e[:2] for e in events if e[1].endswith("model.pt.tmp")]
+    aside = {str(f / "model.pt.tmp") for f in folders}
+    rounds = [models[i:i + 4] for i in range(0, len(models), 4)]
+    assert len(rounds) == 2 and all({e[1] for e in r[:2]} == {e[1] for e in r[2:]} == aside for r in rounds)
+    assert all([e[0] for e in r] == ["sync", "sync", "replace", "replace"] for r in rounds)
+
+
+def test_a_seed_whose_loss_goes_non_finite_stops_the_run_in_one_line_naming_that_seed(ddpg, tmp_path, monkeypatch):
+    """NaN targets for seed 2 only, from the 301st update (step 601) on: the whole group stops at the next row
+    (step 800) in one line naming seed 2, the steps and the quantity, and the group's last whole checkpoints
+    (step 400) with the --resume path that continues them; no seed trains or saves past that row, no error file is
+    left, and that path alone, once the numbers are finite again, continues every seed from step 400."""
     real_target, real_act, calls = ddpg.td_target, ddpg.act, []
 
     def td_target(batch, *args):
@@ -320,16 +399,44 @@ def test_a_seed_whose_loss_goes_non_finite_ends_alone(ddpg, tmp_path, monkeypatc
         y = real_target(batch, *args)
         return torch.cat([y[:1], y[1:2] * float("nan"), y[2:]]) if len(calls) > 300 else y
 
-    monkeypatch.setattr(ddpg, "td_target", td_target)
-    monkeypatch.setattr(ddpg, "act", lambda *a, **k: np.nan_to_num(real_act(*a, **k)))  # keep acting
-    with pytest.raises(SystemExit) as exit:
-        group_run(ddpg, tmp_path, "r__s{seed}", "--total-timesteps", 1200, "--num-seeds", 3, "--checkpoint-every", 400)
-    message = exit.value.code
-    assert "seed 2: non-finite critic_loss in steps 601-800" in message and "\n" not in message
-    assert "seed 1" not in message and "seed 3" not in message
-    assert "non-finite critic_loss in steps 601-800" in (tmp_path / "r__s2" / "error.txt").read_text()
+    with monkeypatch.context() as patch:
+        patch.setattr(ddpg, "td_target", td_target)
+        patch.setattr(ddpg, "act", lambda *a, **k: np.nan_to_num(real_act(*a, **k)))  # keep acting
+        message = error_of(ddpg, group_argv(tmp_path, "r__s{seed}", "--total-timesteps", 1200, "--num-seeds", 3,
+                                            "--checkpoint-every", 400))
+    assert message.startswith("ddpg.py: error: seed 2: non-finite critic_loss in steps 601-800") and "\n" not in message
+    assert "seed 1" not in message and "seed 3" not in message and "step 400" in message
+    [resume] = re.findall(r"--resume (\S+)", message)
+    assert resume == str(tmp_path / "r__s{seed}" / "model.pt")
+    assert {p.name for p in tmp_path.rglob("*") if p.is_file()} == {"config.json", "metrics.csv", "model.pt", ".lock"}
     steps = {s: [int(r["step"]) for r in read_metrics(tmp_path / f"r__s{s}" / "metrics.csv")] for s in (1, 2, 3)}
-    assert steps[2] == [200, 400, 600, 800] and steps[1] == steps[3] == [200, 400, 600, 800, 1000, 1200]
-    ckpts = {s: load_ckpt(tmp_path / f"r__s{s}" / "model.pt") for s in (1, 2, 3)}
-    assert [ckpts[s]["step"] for s in (1, 2, 3)] == [1200, 400, 1200]
-    assert all(torch.isfinite(v).all() for s in (1, 3) for v in ckpts[s]["critic"].values())
+    assert steps[2] == [200, 400, 600, 800] and all(set(steps[s]) <= {200, 400, 600, 800} for s in (1, 3))
+    assert [load_ckpt(tmp_path / f"r__s{s}" / "model.pt")["step"] for s in (1, 2, 3)] == [400] * 3
+    assert ddpg.main(["--resume", resume, "--stop-after-step", "600"])["step"] == 600
+    for s in (1, 2, 3):
+        assert [int(r["step"]) for r in read_metrics(tmp_path / f"r__s{s}" / "metrics.csv")] == [200, 400, 600]
+        ckpt = load_ckpt(tmp_path / f"r__s{s}" / "model.pt")
+        assert ckpt["step"] == 600 and all(torch.isfinite(v).all() for v in ckpt["critic"].values())
+
+
+# ---------------------------------------------------------------------------------------------
+# What a group may hold: every seed's replay buffer
+# ---------------------------------------------------------------------------------------------
+def fake_meminfo(module, tmp_path, monkeypatch, kilobytes):
+    """The module's check_memory reading MemAvailable: `kilobytes` kB from a file of the test's (/proc/meminfo as
+    check_memory names it, through the module's Path)."""
+    meminfo, real = tmp_path / "meminfo", module.Path
+    meminfo.write_text(f"MemTotal: {10 * kilobytes} kB\nMemAvailable: {kilobytes} kB\n")
+    monkeypatch.setattr(module, "Path", lambda *parts: real(meminfo) if parts == ("/proc/meminfo",) else real(*parts))
+
+
+def test_a_groups_replay_buffers_over_nine_tenths_of_the_available_memory_are_refused(td3, tmp_path, monkeypatch):
+    """The replay buffers of a group, every seed's (here 2 x 20 rows of 36 bytes, Pendulum-v1's 2 * 3 + 1 + 2
+    floats: 1440 bytes), over 90 % of MemAvailable (here 1 kB): refused in one line naming --num-seeds before a run
+    folder is made; the same run of one seed (720 bytes) goes on."""
+    fake_meminfo(td3, tmp_path, monkeypatch, 1)
+    tiny = ["--total-timesteps", 20, "--learning-starts", 10, "--eval-episodes", 1]
+    message = error_of(td3, group_argv(tmp_path, "g__s{seed}", *tiny, "--num-seeds", 2))
+    assert message.startswith("td3.py: error: the replay buffer") and "--num-seeds" in message and "\n" not in message
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["meminfo"]
+    assert group_run(td3, tmp_path, "alone", *tiny)["step"] == 20
