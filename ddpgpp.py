@@ -9,8 +9,9 @@ Defaults are the DDPG++ paper's Appendix A (gamma, tau and buffer size are TD3's
 its per-env settings (learning starts 10000 on HalfCheetah and Ant, learning rate 1e-4 on Humanoid).
 Departing from Algorithm 1: one update per env step after the burn-in, not T steps then T updates.
 --num-seeds K trains K independent seeds in lockstep, every network with a leading seed axis.
-It writes only into its run folders; it sets OMP_WAIT_POLICY=PASSIVE (if unset), torch's threads,
-flush-denormal, SIGINT/SIGTERM handlers while training and, as flagged, determinism, MUJOCO_GL=egl.
+It writes only into its run folders; it sets OMP_WAIT_POLICY=PASSIVE and TORCHINDUCTOR_CACHE_DIR (if
+unset), torch's threads, flush-denormal, MuJoCo's warning callback, SIGINT/SIGTERM handlers while it
+trains and, if flagged, torch's deterministic algorithms.
 """
 import copy
 import math
@@ -165,10 +166,10 @@ Batch = namedtuple("Batch", "obs actions rewards dones next_obs")  # (S, B, ...)
 class ReplayBuffer:
     """Each seed's last `capacity` transitions (x, u, r, d, x'), the t-th in row t % capacity."""
 
-    def __init__(self, seeds, capacity, obs_dim, act_dim, device, hold=False):
+    def __init__(self, seeds, capacity, obs_dim, act_dim, device):
         self.capacity, self.obs_dim, self.act_dim = capacity, obs_dim, act_dim
         shape = (seeds, capacity, 2 * obs_dim + act_dim + 2)  # a row: x, u, r, d, x'
-        self.data = (torch.zeros if hold else torch.empty)(shape, dtype=torch.float, device=device)
+        self.data = torch.empty(shape, dtype=torch.float, device=device)
         self.seed_index = torch.arange(seeds, device=device)[:, None]
         self.added = 0  # transitions added per seed, ever
 

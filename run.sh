@@ -39,12 +39,13 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 #: Other commands: test (python -m pytest -n 2 --dist loadgroup -q [pytest args]); publish (each finished run as the
 #: repository keeps it: RESULTS_DIR/runs/<run>/ its config.json, paths relative, and metrics.csv;
 #: RESULTS_DIR/policies/<run>.pt what --eval-only needs, small enough to commit, tools/publish.py); gpu-check (the CUDA
-#: path in about 8 minutes, tests/gpu_check.py; without CUDA its CPU half); bench (seed-steps per second of each file at
+#: path in about 6 minutes, tests/gpu_check.py; without CUDA its CPU half); bench (seed-steps per second of each file at
 #: K = 1 2 4 8 16 seeds in one process, tools/bench.py: --env --rounds --steps --learning-starts --ks --batches
 #: --cleanrl DIR --against DIR, the files of another checkout timed in the same rounds).
 #: Per-env settings (Appendix A): learning starts 10000 for HalfCheetah and Ant, else 1000; learning rate 1e-4
 #: for Humanoid; 3M steps for Hopper, 10M for the rest. Every run gets learning starts min(paper, steps/10),
-#: --eval-every min(5000, steps/10), --log-every min(1000, eval every), --checkpoint-every min(10000, steps/10).
+#: --eval-every min(5000, steps/10), --log-every min(1000, eval every), --checkpoint-every min(10000, steps/10)
+#: (Humanoid: min(50000, steps/10), as its checkpoint holds a 5-10x larger buffer).
 #:
 #: Options:
 #:   --seeds N          seeds 1..N (default: the experiment's)
@@ -63,15 +64,19 @@ if [[ $PY != */* ]]; then PY=$(command -v "$PY" || echo "$PY"); elif [[ $PY != /
 #:   --partition P, --time T, --mem M, --account A, --cpus-per-task N (also each task's --threads; default 1)
 #:                      #SBATCH lines (with --slurm); without --mem, the largest task's peak memory + 20 % + 1 GiB,
 #:                      and a --mem below that is refused
-#:   -- FLAGS           appended to every run's command (e.g. -- --device cuda --no-save-buffer)
+#:   --no-plan          run the grid unsized, without tools/plan.py (which imports each file and makes its env):
+#:                      --jobs processes at once, and with --slurm no #SBATCH --mem but one given; each run still
+#:                      refuses a replay buffer over 90 % of the memory available
+#:   -- FLAGS           appended to every run's command (e.g. -- --device cuda --buffer-size 200000)
 #: Python: $PYTHON, else the active venv's or conda env's python, else this checkout's .venv, else python3
 #: (an absolute path, also in the SLURM script).
 #:
-#: Runs: DIR/<experiment>__<env>__<method>[__<flag-tag>]__s<seed>, output in each one's run.log. A rerun skips finished
+#: Runs: DIR/<experiment>__<env>__<method>[__<flag-tag>]__s<seed>, output in each one's run.log, each process's after
+#: a line "# kit commit SHA" (the kit's git commit as the process starts, else unknown). A rerun skips finished
 #: seeds, resumes those with a checkpoint (so a larger --steps extends a run), moves the others aside (DIR.stale-TIME)
 #: and starts them; Ctrl-C or SIGTERM checkpoints every run. A second run.sh of this experiment and DIR is refused, and
 #: so is a folder whose .lock a run holds. Sized first: as many processes at once as fit in 90 % of the free memory,
-#: the checkpoints in 90 % of the free disk (-- --no-check-resources skips it). More, and SLURM: docs/running.md.
+#: the checkpoints in 90 % of the free disk (--no-plan skips it). More, and SLURM: docs/running.md.
 #: Tables and plots: python plot.py [--runs DIR] [EXPERIMENT ...].
 usage() { sed -n 's/^#: \{0,1\}//p' "${BASH_SOURCE[0]}"; }
 
@@ -112,10 +117,13 @@ paper_settings() {
   case $1 in HalfCheetah-*|Ant-*) paper_learning_starts=10000 ;; *) paper_learning_starts=1000 ;; esac
   case $1 in Hopper-*) paper_steps=3000000 ;; *) paper_steps=10000000 ;; esac
   case $1 in Humanoid-*) paper_learning_rate=1e-4 ;; *) paper_learning_rate="" ;; esac
+  # the kit's, not the paper's: model.pt holds the buffer, whose rows are 5-10x larger on Humanoid (docs/running.md)
+  case $1 in Humanoid-*) checkpoint_every=50000 ;; *) checkpoint_every=10000 ;; esac
 }
 
 # Options
 EXPERIMENT="" SEEDS="" STEPS="" ENV_ID="" ENV_VERSION=4 JOBS=1 JOBS_SET="" PACK=5 OUT=runs DRY_RUN="" SLURM="" ONLY=""
+NO_PLAN=""
 PARTITION="" TIME="" MEM="" ACCOUNT="" CPUS=1 EXTRA=()
 parse_options() {
   while (($#)); do
@@ -134,6 +142,7 @@ parse_options() {
         esac
         shift ;;
       --dry-run) DRY_RUN=1 ;;
+      --no-plan) NO_PLAN=1 ;;
       --slurm) SLURM=1 ;;
       --) shift; EXTRA=("$@"); break ;;
       -*) die "unknown option $1 (see --help)" ;;
@@ -155,7 +164,7 @@ parse_options() {
 # ---------------------------------------------------------------------------------------------
 build_grid() {
   local threads=$CPUS cpus exp seeds steps rest env method algo flags name first total tenth eval_every quoted
-  local paper_learning_starts paper_steps paper_learning_rate
+  local paper_learning_starts paper_steps paper_learning_rate checkpoint_every
   cpus=$(nproc 2>/dev/null || getconf _NPROCESSORS_ONLN)
   [[ -n $SLURM ]] || threads=$((cpus / JOBS > 0 ? cpus / JOBS : 1))
   local -a envs methods cmd method_flags
@@ -182,7 +191,7 @@ build_grid() {
           cmd=("$PY" "$KIT/$algo.py" --env "$env" --total-timesteps "$total"
             --learning-starts $((tenth < paper_learning_starts ? tenth : paper_learning_starts))
             --eval-every "$eval_every" --log-every $((eval_every < 1000 ? eval_every : 1000))
-            --checkpoint-every $((tenth < 10000 ? tenth : 10000)) --threads "$threads"
+            --checkpoint-every $((tenth < checkpoint_every ? tenth : checkpoint_every)) --threads "$threads"
             --exp-name "$EXPERIMENT" --output-dir "$OUT"
             ${paper_learning_rate:+--learning-rate "$paper_learning_rate"} "${method_flags[@]}" "${EXTRA[@]}")
           printf -v quoted '%q ' "${cmd[@]}"
@@ -197,13 +206,13 @@ build_grid() {
 # ---------------------------------------------------------------------------------------------
 # The plan (tools/plan.py): each process sized by its file's plan(argv), beside what is free here; fills MEMS
 # (its peak memory), DISKS (the disk its checkpoints keep) and DEVICES, and for a run here FITS (processes at
-# once), NOTES and REFUSAL. Skipped (PLANNED empty) with -- --no-check-resources. Any failure is one line.
+# once), NOTES and REFUSAL. Skipped (PLANNED empty) with --no-plan. Any failure is one line.
 # ---------------------------------------------------------------------------------------------
 MEMS=() DISKS=() DEVICES=() NOTES=() FITS="" PLANNED="" REFUSAL=""
 plan() {
   local i line lines=() out=() words=()
   FITS=$JOBS  # (unplanned: the --jobs asked for)
-  [[ " ${EXTRA[*]} " == *" --no-check-resources "* ]] && return 0
+  [[ -z $NO_PLAN ]] || return 0
   [[ -x $PY ]] || die "cannot plan the grid: no Python at $PY: set PYTHON to one with the kit's packages"
   for i in "${!TEMPLATES[@]}"; do
     lines+=("${CMDS[i]} --seed ${FIRSTS[i]} --num-seeds ${COUNTS[i]} --run-name $(printf %q "${TEMPLATES[i]##*/}")")
@@ -259,6 +268,14 @@ lock_holder() {
   echo "pid ${pid:-?} on ${host:-?}"
 }
 
+# kit_commit: the git commit of the kit (KIT), where it is a git checkout of its own; else unknown
+kit_commit() {
+  local top
+  if top=$(git -C "$KIT" rev-parse --show-toplevel 2>/dev/null) && [[ $top -ef $KIT ]] &&
+    git -C "$KIT" rev-parse --verify -q HEAD 2>/dev/null; then return 0; fi
+  echo unknown
+}
+
 # in_use TEMPLATE FIRST COUNT: whether a run holds one of these seeds' folders (each said in one line)
 in_use() {
   local seed holder found=1
@@ -273,8 +290,8 @@ in_use() {
 # launch_pack TOTAL TEMPLATE FIRST COUNT COMMAND...: seeds FIRST..FIRST+COUNT-1 of one grid cell (TEMPLATE
 # is their run folder, {seed} for the seed): skip the finished ones, move the stale ones aside, then run
 # each group of consecutive seeds in the same state (new, or a checkpoint at the same step) as one
-# process, its output in each of its seeds' run.log; none of it where a run holds one of their folders (unless
-# SKIP_LOCKS is set). With DRY_RUN set, print what it would do.
+# process, its output in each of its seeds' run.log after a line "# kit commit SHA"; none of it where a run holds
+# one of their folders (unless SKIP_LOCKS is set). With DRY_RUN set, print what it would do.
 launch_pack() {
   local total=$1 template=$2 first=$3 count=$4 i j dir stopping="" child rc=0
   shift 4
@@ -293,7 +310,7 @@ launch_pack() {
   if ((${#resumes[@]} > 1)); then  # seeds resume together only from checkpoints at one step
     for i in "${resumes[@]}"; do at+=("${template//\{seed\}/$((first + i))}/model.pt"); done
     read -ra at < <("$1" -c 'import sys, torch
-print(*(torch.load(p, map_location="cpu", weights_only=False)["step"] for p in sys.argv[1:]))' \
+print(*(torch.load(p, map_location="cpu", weights_only=False, mmap=True)["step"] for p in sys.argv[1:]))' \
       "${at[@]}" 2>/dev/null) || true
     for i in "${!resumes[@]}"; do states[resumes[i]]=resume@${at[i]:-$i}; done
   fi
@@ -311,6 +328,7 @@ print(*(torch.load(p, map_location="cpu", weights_only=False)["step"] for p in s
     for ((dir = first + i; dir < first + j; dir++)); do
       mkdir -p "${template//\{seed\}/$dir}"; logs+=("${template//\{seed\}/$dir}/run.log")
     done
+    printf '# kit commit %s\n' "$(kit_commit)" | tee -a "${logs[@]}" >/dev/null
     # (tee ignores INT and TERM: a signal to the whole process group finds it still writing the run's last words)
     "${group[@]}" > >(trap '' TERM; exec tee -ia "${logs[@]}" >/dev/null) 2>&1 &
     child=$!
@@ -391,7 +409,7 @@ run_local() {
 }
 
 # slurm_mem: the #SBATCH --mem of the largest task, in MB: its host memory at its peak (the buffer, where it is
-# on the CPU; a requeued task resumes, and loads its buffer a piece at a time) plus 20 % and 1 GiB for the
+# on the CPU; a requeued task resumes from its model.pt, which torch maps from the file) plus 20 % and 1 GiB for the
 # Python process, torch and MuJoCo; a --mem given below that is refused
 slurm_mem() {
   local i need=0 n unit given
@@ -419,7 +437,8 @@ slurm_script() {
     [[ -z ${option#*=} ]] || echo "#SBATCH --$option"
   done
   printf '%s\n' "set -euo pipefail" "DRY_RUN="
-  declare -f run_state lock_holder in_use launch_pack
+  printf 'KIT=%q\n' "$KIT"
+  declare -f run_state lock_holder kit_commit in_use launch_pack
   # shellcheck disable=SC2016  # expanded by the array task
   echo 'case $SLURM_ARRAY_TASK_ID in'
   for i in "${!TEMPLATES[@]}"; do

@@ -2,20 +2,17 @@
 
     ./run.sh gpu-check [--budget SECONDS] [--parts NAME,...] [--out DIR]     (or python tests/gpu_check.py ...)
 
-With CUDA (the GPU half, about 8 minutes in all, each part under its own time budget):
+With CUDA (the GPU half, about 6 minutes in all, each part under its own time budget):
   correctness  each file trains Hopper-v4 with --num-seeds 3 on the device, is stopped by SIGTERM, resumes from
-               its checkpoint and buffer to the end, and --eval-only of its last seed reproduces its logged final
-               evaluation; beside it, tests/test_seeds.py's stacked-update test (on the device where it runs) and a
-               cold compile of the configurations the compile parts time (so that those find their caches warm)
+               its checkpoint (the replay buffer inside) to the end, and --eval-only of its last seed reproduces its
+               logged final evaluation; beside it, tests/test_seeds.py's stacked-update test (on the device where
+               it runs)
   sync         no host sync inside update (nor in the minibatch sample), under torch.cuda.set_sync_debug_mode
   speed-cpu    seed-steps per second after learning starts of td3.py and ddpgpp.py --propensity, batch 100, on
                this machine's CPU at K = 1 and 8 seeds in one process
   speed-cuda   the same on the GPU at K = 1, 8 and 32, eager
   grid         ./run.sh table1 --env Hopper (the paper's 10 seeds x 3 methods) packed K seeds to a process, all
                processes at once on the one GPU: the seed-steps per second of the whole grid, for several K
-  compile      --compile: the compiled update equals the eager one (and draws the same noise), then its speed
-  cudagraphs   the same, the update compiled with mode="reduce-overhead" (captured in CUDA graphs; no flag of the
-               files since --cudagraphs went: its per-seed generators were never registered with the graph)
 Without CUDA (the CPU half, what tests/test_gpu_check.py runs): correctness, sync (the harness only), speed-cpu
 and grid on the CPU, at tiny sizes (about 2 minutes on two busy cores), each of its time budgets, windows and
 limits scaled as every limit of the tests is (tests/algo_helpers.py's seconds: times this machine's slowness on a
@@ -46,17 +43,16 @@ ROOT = SELF.parents[1]
 ENV, OBS, ACT = "Hopper-v4", 11, 3
 SPEED_FILES = [("td3", []), ("ddpgpp", ["--propensity"])]  # what the speed parts time
 CORRECT_FILES = [("ddpg", []), ("td3", []), ("ddpgpp", ["--propensity"])]
-MODES = {"eager": [], "compile": ["--compile"], "cudagraphs": ["--compile"]}  # (cudagraphs: the compile mode, below)
 # The two scales: the GPU half's, and the CPU half's tiny one (seconds on two busy cores). run: flags of every run;
 # batch: of the correctness and grid runs (the speed runs take the paper's batch 100)
 SIZES = {
     "full": {"run": [], "batch": [], "total": 3000, "starts": 1000, "log": 250, "eval_every": 1000, "episodes": 3,
              "checkpoint": 1000, "stop_at": 2000, "speed": (300, 400, 50), "ks": (1, 8, 32), "cpu_ks": (1, 8),
-             "grid": [5, 10, 2], "grid_seeds": 10, "grid_log": 200, "window": 15, "same_k": 8, "slack": 1},
+             "grid": [5, 10, 2], "grid_seeds": 10, "grid_log": 200, "window": 15, "sync_k": 8, "slack": 1},
     "tiny": {"run": ["--hidden-size", "32", "--threads", "1"], "batch": ["--batch-size", "32"], "total": 400,
              "starts": 100, "log": 50, "eval_every": 200, "episodes": 2, "checkpoint": 100, "stop_at": 200,
              "speed": (100, 100, 10), "ks": (1, 2), "cpu_ks": (1, 2), "grid": [2], "grid_seeds": 2, "grid_log": 50,
-             "window": 3, "same_k": 2, "slack": 4},
+             "window": 3, "sync_k": 2, "slack": 4},
 }
 
 
@@ -207,29 +203,16 @@ def load(name):
     return module
 
 
-def compile_counters(counters):
-    breaks = counters.get("graph_break", {})
-    return {"graphs": counters["stats"].get("unique_graphs", 0), "graph_breaks": sum(breaks.values()),
-            "break_reason": " ".join(str(next(iter(breaks), "")).split())[:80],
-            "cudagraph_skips": counters["inductor"].get("cudagraph_skips", 0)}
-
-
 def speed_job(job):
     """Seed-steps per second after learning starts: K times the median step rate of the rows after the first
-    update row (which holds the compile, if any) and before the last (which holds the final evaluation)."""
-    compiled = job["mode"] != "eager"
-    if compiled:  # a fresh compile for each job, as a new process would make
-        import torch._dynamo
-        from torch._dynamo.utils import counters
-        torch._dynamo.reset()
-        counters.clear()
+    update row (which holds the first allocations) and before the last (which holds the final evaluation)."""
     starts, steps, log_every = job["speed"]
     with tempfile.TemporaryDirectory() as out:
         argv = ["--env", ENV, "--num-seeds", job["k"], "--batch-size", job["batch"],
                 "--total-timesteps", starts + steps, "--learning-starts", starts, "--eval-every", 10**9,
                 "--eval-episodes", 1, "--log-every", log_every,
                 "--no-save-model", "--device", job["device"], "--output-dir", out, "--run-name", "r__s{seed}",
-                *job["run"], *MODES[job["mode"]], *job["flags"]]
+                *job["run"], *job["flags"]]
         with contextlib.redirect_stdout(io.StringIO()):
             load(job["file"]).main([str(a) for a in argv])
         rows = rows_of(Path(out) / "r__s1" / "metrics.csv")
@@ -238,13 +221,9 @@ def speed_job(job):
     steady = [float(r["sps"]) for r in rows[1:-1]] or [float(r["sps"]) for r in rows]
     sps = job["k"] * statistics.median(steady)
     first = float(rows[0]["time"]) - burn_in[0] if burn_in else float("nan")  # the first interval of updates
-    stats = compile_counters(counters) if compiled else {}
-    extra = (f"; first {log_every} updates {first:.1f} s (compile); {stats['graphs']} graphs, {stats['graph_breaks']} "
-             f"graph breaks{' (' + stats['break_reason'] + ')' if stats['break_reason'] else ''}, "
-             f"{stats['cudagraph_skips']} cudagraph skips" if stats else "")
-    return {"sps": sps, "rows": steady, "first_interval_s": first, **stats,
+    return {"sps": sps, "rows": steady, "first_interval_s": first,
             "line": f"{describe(job)}: {sps:.0f} seed-steps/s ({len(steady)} rows, {min(steady) * job['k']:.0f}-"
-                    f"{max(steady) * job['k']:.0f}){extra}"}
+                    f"{max(steady) * job['k']:.0f})"}
 
 
 def agent_and_buffer(module, args, k, device, seed=0):
@@ -296,42 +275,12 @@ def sync_job(job):
     return {"ok": not where, "checked": cuda, "line": f"{describe(job)}: no host sync in update: {result}"}
 
 
-def same_job(job):
-    """The compiled update (mode of job) against the eager one on equal agents, minibatches and generators:
-    8 updates (actor on its file's schedule), each network's parameters to 1e-3 of their norm (rounding gives
-    about 1e-6; noise drawn otherwise than eager's, order 1e-2), and the per-seed generators in the same state
-    afterwards (a graph that replayed stale noise, or drew from another stream, fails)."""
-    import torch
-    from torch._dynamo.utils import counters
-    torch._dynamo.reset()
-    counters.clear()
-    module, device = load(job["file"]), torch.device(job["device"])
-    args = module.parse_args(job["flags"] + ["--batch-size", str(job["batch"])] + job["run"])
-    runs = [agent_and_buffer(module, args, job["k"], device) for _ in range(2)]
-    step = torch.compile(module.update, mode="reduce-overhead" if job["mode"] == "cudagraphs" else None)
-    for i in range(8):
-        for fn, (agent, buffer, rngs) in zip((module.update, step), runs):
-            fn(agent, buffer.sample(args.batch_size, rngs), (i + 1) % args.policy_frequency == 0, args, rngs)
-    worst, name = 0.0, ""
-    for net, a, b in zip(("actor", "critic", "actor_target", "critic_target"), runs[0][0], runs[1][0]):
-        a, b = (torch.cat([p.detach().flatten() for p in n.parameters()]) for n in (a, b))
-        worst, name = max((worst, name), (float((a - b).norm() / a.norm()), net))
-    same_rng = all(torch.equal(g.get_state(), h.get_state()) for g, h in zip(runs[0][2], runs[1][2]))
-    ok = worst <= 1e-3 and same_rng
-    stats = compile_counters(counters)
-    return {"ok": ok, "worst": worst, "same_rng": same_rng, **stats,
-            "line": f"{describe(job)}: compiled update {'equals' if ok else 'DIFFERS FROM'} eager over 8 updates "
-                    f"(largest difference {worst:.1e} of a network's norm, {name}; per-seed generators "
-                    f"{'in the same state' if same_rng else 'DIFFER'}; {stats['graphs']} graphs, "
-                    f"{stats['graph_breaks']} graph breaks, {stats['cudagraph_skips']} cudagraph skips)"}
-
-
 def worker(jobs):
     import gymnasium  # noqa: F401  (first: it adds a filter of its own at import)
     warnings.simplefilter("ignore")  # gymnasium's "v4 is out of date", once per env made
     for job in jobs:
         try:
-            result = {"speed": speed_job, "sync": sync_job, "same": same_job}[job["kind"]](job)
+            result = {"speed": speed_job, "sync": sync_job}[job["kind"]](job)
         except BaseException as error:  # noqa: BLE001  (a SystemExit of main() among them): one line, next job
             result = {"ok": False, "line": f"{describe(job)}: FAILED: {type(error).__name__}: "
                                            f"{' '.join(str(error).split())[:160]}"}
@@ -362,16 +311,9 @@ def setup(report, deadline):
 
 
 def correctness(ctx, deadline):
-    """The three files at once, each: train, SIGTERM, resume, --eval-only; beside them the stacked-update test
-    and (on CUDA) the compile parts' cold compile."""
+    """The three files at once, each: train, SIGTERM, resume, --eval-only; beside them the stacked-update test."""
     stacked = "tests/test_seeds.py::test_a_stacked_update_equals_single_seed_updates"
-    side = [("stacked update", Proc([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", stacked],
-                                    cwd=ROOT))]
-    if ctx.cuda and ctx.warm:
-        for mode in ("compile", "cudagraphs"):
-            warm = [{**job, "speed": (job["speed"][0], 3 * job["speed"][2], job["speed"][2])}
-                    for job in ctx.jobs(mode, "cuda", ctx.size["ks"])]
-            side.append((f"warm-up {mode}", Proc([sys.executable, SELF, "--worker", json.dumps(warm)])))
+    side = Proc([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", stacked], cwd=ROOT)
     with tempfile.TemporaryDirectory() as tmp:
         checks = [Sequence(ctx, name, flags, Path(tmp)) for name, flags in CORRECT_FILES]
         while any(not c.done for c in checks) and time.time() < deadline:
@@ -382,21 +324,12 @@ def correctness(ctx, deadline):
             if not c.done:
                 c.fail(f"timed out at stage {c.stage}")
             ctx.report.line("correctness", c.summary, ok=c.ok, **c.data)
-    name, proc = side[0]
-    rc = proc.wait(deadline + ctx.seconds(20))
-    ctx.report.keep(name, proc.output)
-    counts = last_line(proc.output)
+    rc = side.wait(deadline + ctx.seconds(20))
+    ctx.report.keep("stacked update", side.output)
+    counts = last_line(side.output)
     ctx.report.line("correctness", f"stacked update = K single-seed updates (tests/test_seeds.py, cpu float64 to 1e-6"
                     f"{'; cuda float64 to 1e-6 and float32 to ' + TOL32 + ' of each norm' if ctx.cuda else ''}): "
                     + ("ok" if rc == 0 else "timed out" if rc is None else "FAILED") + f": {counts}", ok=rc == 0)
-    for name, proc in side[1:]:  # the warm-up's first intervals are the cold compile times
-        proc.kill()
-        ctx.report.keep(name, proc.output)
-        done = [json.loads(line[7:]) for line in proc.lines if line.startswith("RESULT ")]
-        said = [f"{describe(r['job'])} " + (f"{r['first_interval_s']:.0f} s" if r.get("sps") else "same as eager"
-                                            if r.get("same_rng") and r.get("ok") else "failed") for r in done]
-        ctx.report.line("correctness", f"{name} (cold compile beside the runs above; the first updates of each "
-                        f"speed job): {', '.join(said) or 'none finished'}", results=done)
 
 
 TOL32 = "1e-4"  # the float32 tolerance of the stacked-update test on CUDA (tests/test_seeds.py)
@@ -453,7 +386,7 @@ class Sequence:
             if p.p.poll() is None:
                 return
             self.ctx.report.keep(f"correctness {self.label} resume", p.output)
-            if p.p.returncode != 0 or "resumed" not in p.output or "without a saved replay buffer" in p.output:
+            if p.p.returncode != 0 or "resumed" not in p.output:
                 return self.fail(f"exit {p.p.returncode}: {last_line(p.output)}")
             for seed in self.seeds:
                 steps = [int(r["step"]) for r in self.metrics(seed)]
@@ -473,28 +406,28 @@ class Sequence:
             self.data.update(logged=logged, eval_only=again, seconds=round(time.time() - self.t0, 1))
             self.ok, self.done = abs(again - logged) <= 0.005 + 1e-5 * abs(logged), True
             self.summary = (f"{self.label}: {'ok' if self.ok else 'FAILED'}: K=3, SIGTERM at step "
-                            f"{self.data['stopped_at']}, resumed from checkpoint and buffer to {s['total']}; "
+                            f"{self.data['stopped_at']}, resumed from its checkpoint to {s['total']}; "
                             f"--eval-only of seed {self.seeds[-1]}: {again:.2f} against {logged:.2f} logged "
                             f"({s['episodes']} episodes); {self.data['seconds']:.0f} s")
 
 
 def sync(ctx, deadline):
-    k = ctx.size["same_k"]
+    k = ctx.size["sync_k"]
     jobs = [{"kind": "sync", "file": name, "flags": flags, "k": k, "device": ctx.device, "run": ctx.size["run"]}
             for name, flags in [("ddpg", []), ("td3", []), ("ddpgpp", []), ("ddpgpp", ["--propensity"])]]
     run_workers(ctx.report, "sync", jobs, deadline, ctx.seconds(5))
 
 
-def speed(ctx, deadline, mode, device, ks):
-    part = "speed-cpu" if device == "cpu" else "speed-cuda" if mode == "eager" else mode
-    results = run_workers(ctx.report, part, ctx.jobs(mode, device, ks), deadline, ctx.seconds(5))
+def speed(ctx, deadline, device, ks):
+    part = f"speed-{device}"
+    results = run_workers(ctx.report, part, ctx.jobs(device, ks), deadline, ctx.seconds(5))
     ctx.speeds[part] = {f"{describe(r['job'])}": r.get("sps") for r in results if r["job"]["kind"] == "speed"}
 
 
 def grid(ctx, deadline):
     """./run.sh table1 --env Hopper: the paper's seeds x 3 methods, K seeds to a process, every process at once;
     the seed-steps per second of the whole grid over a window in which every process is updating."""
-    s = ctx.size
+    s, starts = ctx.size, 1000  # run.sh's learning starts for Hopper at --steps 10**6: min(1000, steps / 10)
     for k in s["grid"]:
         if time.time() > deadline - ctx.seconds(20):
             ctx.report.line("grid", f"K={k}: not run: the part's time was spent", k=k, ok=None)
@@ -504,10 +437,9 @@ def grid(ctx, deadline):
             cmd = ["bash", ROOT / "run.sh", "table1", "--env", "Hopper", "--seeds", s["grid_seeds"], "--steps", 10**6,
                    "--seeds-per-process", k, "--jobs", processes, "--output-dir", tmp, "--", "--device", ctx.device,
                    "--eval-every", 10**7, "--log-every", s["grid_log"], "--checkpoint-every", 0, "--no-save-model",
-                   "--no-save-buffer", *s["run"], *s["batch"]]
+                   *s["run"], *s["batch"]]
             proc, t = Proc(cmd, env={"PYTHON": sys.executable}), time.time()
             folders = lambda: sorted(Path(tmp).glob("table1__*__s*"))  # noqa: E731
-            starts = 1000  # run.sh's learning starts for Hopper at --steps 10**6: min(1000, steps / 10)
             updating = lambda f: [r for r in rows_of(f / "metrics.csv") if int(r["step"]) > starts + s["grid_log"]]
             window_end = deadline - ctx.seconds(8)
             while time.time() < window_end and proc.p.poll() is None:  # until every seed is past its first update row
@@ -544,8 +476,8 @@ def grid(ctx, deadline):
 
 
 class Context:
-    def __init__(self, report, cuda, size, warm, cpus, scale=1.0):
-        self.report, self.cuda, self.size, self.warm, self.cpus = report, cuda, SIZES[size], warm, cpus
+    def __init__(self, report, cuda, size, cpus, scale=1.0):
+        self.report, self.cuda, self.size, self.cpus = report, cuda, SIZES[size], cpus
         self.device = "cuda" if cuda else "cpu"
         self.scale = scale  # of every time budget, window and limit: time_scale()'s in the CPU half, else 1
         self.speeds, self.grids = {}, {}
@@ -554,15 +486,12 @@ class Context:
         """A time budget, window or limit of `idle` seconds, scaled."""
         return idle * self.scale
 
-    def jobs(self, mode, device, ks):
-        """A speed part's jobs: with a compiler mode first whether the compiled update computes the eager one
-        (at K = same_k), then the speeds, K = 1, then the largest, then the rest, each for both files."""
+    def jobs(self, device, ks):
+        """A speed part's jobs, eager: K = 1, then the largest, then the rest, each for both files."""
         order = [ks[0], *sorted(ks[1:], reverse=True)]
-        job = {"device": device, "mode": mode, "batch": 100, "speed": self.size["speed"], "run": self.size["run"]}
-        same = [{**job, "kind": "same", "file": name, "flags": flags, "k": self.size["same_k"]}
-                for name, flags in SPEED_FILES if mode != "eager"]
-        return same + [{**job, "kind": "speed", "file": name, "flags": flags, "k": k}
-                       for k in order for name, flags in SPEED_FILES]
+        job = {"device": device, "mode": "eager", "batch": 100, "speed": self.size["speed"], "run": self.size["run"]}
+        return [{**job, "kind": "speed", "file": name, "flags": flags, "k": k}
+                for k in order for name, flags in SPEED_FILES]
 
 
 def main(argv=None):
@@ -572,7 +501,6 @@ def main(argv=None):
     parser.add_argument("--parts", default=",".join(PARTS), help="comma-separated parts (default: all of them)")
     parser.add_argument("--out", default=os.environ.get("OUT") or "runs/gpu-check", help="folder of the results")
     parser.add_argument("--size", choices=list(SIZES), help="full on CUDA, tiny without (default)")
-    parser.add_argument("--no-warm-up", dest="warm", action="store_false", help="no cold compile beside correctness")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
@@ -594,7 +522,7 @@ def check(args, report):
     scale, why = time_scale()
     info = setup(report, time.time() + 30 * scale)  # (a limit that only catches a hang: scaled on either half)
     cuda = bool(info.get("gpu"))
-    ctx = Context(report, cuda, args.size or ("full" if cuda else "tiny"), args.warm, info.get("cpus") or 1,
+    ctx = Context(report, cuda, args.size or ("full" if cuda else "tiny"), info.get("cpus") or 1,
                   1.0 if cuda else scale)
     if not cuda:
         report.line("limits", f"the CPU half's time budgets, windows and limits x {scale:.2f} ({why}), as the "
@@ -616,7 +544,7 @@ def check(args, report):
             continue
         try:
             run(ctx, deadline)
-        except Exception as error:  # one line, and the next part runs
+        except Exception as error:  # noqa: BLE001 (one line, and the next part runs)
             report.line(part, f"FAILED: {type(error).__name__}: {' '.join(str(error).split())[:200]}", ok=False)
         report.line(part, f"part done in {time.time() - t:.0f} s (budget {deadline - t:.0f} s)")
     best = {part: max(v.items(), key=lambda kv: kv[1] or 0) for part, v in ctx.speeds.items() if v}
@@ -634,11 +562,9 @@ def check(args, report):
 PARTS = {
     "correctness": (120, False, correctness),
     "sync": (40, False, sync),
-    "speed-cpu": (45, False, lambda ctx, deadline: speed(ctx, deadline, "eager", "cpu", ctx.size["cpu_ks"])),
-    "speed-cuda": (50, True, lambda ctx, deadline: speed(ctx, deadline, "eager", "cuda", ctx.size["ks"])),
+    "speed-cpu": (45, False, lambda ctx, deadline: speed(ctx, deadline, "cpu", ctx.size["cpu_ks"])),
+    "speed-cuda": (50, True, lambda ctx, deadline: speed(ctx, deadline, "cuda", ctx.size["ks"])),
     "grid": (110, False, grid),
-    "compile": (0.55, True, lambda ctx, deadline: speed(ctx, deadline, "compile", "cuda", ctx.size["ks"])),
-    "cudagraphs": (1.0, True, lambda ctx, deadline: speed(ctx, deadline, "cudagraphs", "cuda", ctx.size["ks"])),
 }
 
 

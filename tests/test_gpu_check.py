@@ -30,9 +30,9 @@ def no_subprocess_left():
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the CPU half is what a machine without CUDA runs")
 def test_the_cpu_half_checks_each_file_and_measures_speed_and_a_grid(tmp_path):
     """Without CUDA, at tiny sizes on Hopper-v4: each file trains 3 seeds, stops on SIGTERM, resumes from its
-    checkpoint and buffer to the end, and --eval-only of its last seed gives its logged final eval return; the
-    stacked-update test passes; the sync harness runs every update; seed-steps per second of td3.py and ddpgpp.py
-    --propensity at K = 1 and 2; a grid of three processes through run.sh; the CUDA parts say they were skipped;
+    checkpoint (its replay buffer inside) to the end, and --eval-only of its last seed gives its logged final eval
+    return; the stacked-update test passes; the sync harness runs every update; seed-steps per second of td3.py and
+    ddpgpp.py --propensity at K = 1 and 2; a grid of three processes through run.sh; the CUDA part says it was skipped;
     gpu_check.txt holds the lines printed, gpu_check.json their numbers; exit status 0."""
     with Child([sys.executable, "tests/gpu_check.py", "--out", str(tmp_path)], cwd=ROOT, text=True,
                stdout=subprocess.PIPE, stderr=subprocess.PIPE, stop=signal.SIGTERM, grace=60) as proc:
@@ -55,8 +55,7 @@ def test_the_cpu_half_checks_each_file_and_measures_speed_and_a_grid(tmp_path):
     assert set(speeds) == {(f, k) for f in ("td3", "ddpgpp") for k in size["cpu_ks"]} and min(speeds.values()) > 0
     [grid] = [e for e in data["grid"] if "sps" in e]
     assert grid["ok"] and grid["processes"] == 3 and grid["sps"] > 0 and len(grid["per_seed"]) == 6
-    for part in ("speed-cuda", "compile", "cudagraphs"):
-        assert [e["line"].split(": ", 1)[1] for e in data[part]] == ["skipped: no CUDA device here"]
+    assert [e["line"].split(": ", 1)[1] for e in data["speed-cuda"]] == ["skipped: no CUDA device here"]
     assert data["summary"][0]["line"].endswith("; 0 checks failed")
 
 
@@ -71,12 +70,12 @@ def test_a_part_that_fails_says_why_in_one_line_and_the_next_part_runs(tmp_path,
 
     monkeypatch.setitem(gpu_check.PARTS, "sync", (40, False, broken))
     monkeypatch.setitem(gpu_check.PARTS, "grid", (40, False, lambda ctx, deadline: ran.append(deadline)))
-    assert gpu_check.main(["--out", str(tmp_path), "--parts", "sync,grid,compile,nonsense"]) == 1
+    assert gpu_check.main(["--out", str(tmp_path), "--parts", "sync,grid,speed-cuda,nonsense"]) == 1
     lines = [line.split("] ", 1)[1] for line in (tmp_path / "gpu_check.txt").read_text().splitlines()]
     assert lines.pop(0).startswith("limits: the CPU half's time budgets, windows and limits x ")
     assert lines[0] == "sync: FAILED: RuntimeError: broken on purpose" and lines[1].startswith("sync: part done in")
     assert len(ran) == 1 and ran[0] > time.time() and lines[2].startswith("grid: part done in")
-    assert lines[3] == "compile: skipped: no CUDA device here"
+    assert lines[3] == "speed-cuda: skipped: no CUDA device here"
     assert lines[4].startswith("nonsense: unknown part (parts: correctness, sync,")
     assert lines[5].startswith("summary: no grid measured") and lines[5].endswith("; 2 checks failed")
 
@@ -119,7 +118,7 @@ def test_the_cpu_half_scales_its_time_budgets_as_the_tests_limits_are(tmp_path, 
     for gpu, factor in [(None, scale), ("a GPU", 1.0)]:
         seen.clear()
 
-        def setup(report, deadline):
+        def setup(report, deadline, gpu=gpu):
             seen["setup"] = deadline - time.time()
             return {"cpus": 2, "gpu": gpu}
         monkeypatch.setattr(gpu_check, "setup", setup)

@@ -709,7 +709,7 @@ def run_sh_grids(tmp_path):
     found = []
     for experiment in dict.fromkeys(re.findall(r"^(\w+) ", grids, re.M)):
         result = run_child(["bash", str(ROOT / "run.sh"), experiment, "--dry-run", "--seeds", "1", "--output-dir",
-                            str(tmp_path / "grid"), "--", "--no-check-resources"], 60, cwd=tmp_path,
+                            str(tmp_path / "grid"), "--no-plan"], 60, cwd=tmp_path,
                            env={**os.environ, "PYTHON": sys.executable})
         assert result.returncode == 0, result.stderr
         for line in result.stdout.splitlines():

@@ -4,7 +4,10 @@ Nothing trains here: the grids are read from --dry-run, and the runs that are la
 copy of run.sh with a python stub that only records its arguments. run.sh is given the interpreter
 that runs the tests ($PYTHON), whatever `python` on PATH is."""
 import contextlib
+import ctypes.util
 import fcntl
+import importlib
+import importlib.util
 import json
 import math
 import os
@@ -18,6 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -28,6 +32,14 @@ ROOT = Path(__file__).resolve().parents[1]
 RUN_SH = ROOT / "run.sh"
 HEADER = ("step,time,sps,train_return,train_length,train_episodes,eval_return,eval_std,eval_success,critic_loss,"
           "actor_loss,q_mean,propensity_accuracy,beta_mean,beta_tilde_mean,ess\n")
+
+
+def tool(name, monkeypatch):
+    """tools/<name>.py imported afresh as run.sh runs it (tools/ first on sys.path), for the test that calls this."""
+    monkeypatch.syspath_prepend(str(ROOT / "tools"))
+    for module in (name, "kit"):
+        sys.modules.pop(module, None)
+    return importlib.import_module(name)
 
 
 def run_sh(*args, script=RUN_SH, check=True, env=None):
@@ -62,10 +74,9 @@ def cpus(folder, n):
 
 def processes(*args, env=None, planned=False):
     """The processes of a --dry-run: one dict of flags (plus 'python' and 'file') per command line. Unless planned,
-    with -- --no-check-resources (left out of the dicts), which skips the sizing of the grid (a Python process that
-    imports torch and makes each env: seconds a dry run): for the tests of what a grid is, not of whether it fits."""
-    extra = [] if planned else ["--no-check-resources"] if "--" in args else ["--", "--no-check-resources"]
-    result = run_sh(args[0], "--dry-run", *args[1:], *extra, check=False, env=env)
+    with --no-plan, which skips the sizing of the grid (a Python process that imports torch and makes each env:
+    seconds a dry run): for the tests of what a grid is, not of whether it fits."""
+    result = run_sh(args[0], "--dry-run", *[] if planned else ["--no-plan"], *args[1:], check=False, env=env)
     assert result.returncode == 0 or RESOURCES.match(result.stderr.splitlines()[-1]), result.stderr
     out = result.stdout
     found = []
@@ -82,7 +93,7 @@ def processes(*args, env=None, planned=False):
             else:
                 flags[key] = words[i + 1]
                 i += 2
-        found.append({key: value for key, value in flags.items() if planned or key != "no-check-resources"})
+        found.append(flags)
     return found
 
 
@@ -96,7 +107,7 @@ def commands(*args, env=None, planned=False):
 
 # Grids whose planning (each process sized by the files, which make its env) cannot run here: ADROIT's env needs
 # gymnasium-robotics, which the kit does not install
-UNPLANNED = {"adroit": ["--", "--no-check-resources"]}
+UNPLANNED = {"adroit": ["--no-plan"]}
 
 
 def write_run(folder, steps, total, eval_last=True, checkpoint=False):
@@ -195,7 +206,8 @@ def test_table1_paper_settings(tmp_path):
         assert r["learning-starts"] == ("10000" if base in ("HalfCheetah", "Ant") else "1000")
         assert r.get("learning-rate") == ("1e-4" if base == "Humanoid" else None)
         assert r["total-timesteps"] == ("3000000" if base == "Hopper" else "10000000")
-        assert (r["eval-every"], r["log-every"], r["checkpoint-every"]) == ("5000", "1000", "10000")
+        assert (r["eval-every"], r["log-every"]) == ("5000", "1000")
+        assert r["checkpoint-every"] == ("50000" if base == "Humanoid" else "10000")  # (its buffer: 5-10x larger rows)
         assert r["exp-name"] == "table1" and r["output-dir"] == str(tmp_path)
         assert r["run-name"] == f"table1__{r['env']}__{r['file'][:-3]}__s1"
 
@@ -242,8 +254,8 @@ def test_jobs_threads_and_extra_flags(tmp_path):
     twelve = cpus(tmp_path, 12)
     for jobs, threads in ((1, "12"), (2, "6"), (5, "2"), (12, "1"), (1000, "1")):
         assert {r["threads"] for r in commands("smoke", "--jobs", jobs, env=twelve)} == {threads}, jobs
-    runs = commands("smoke", "--", "--device", "cuda", "--save-buffer", "--no-check-resources")  # (no CUDA to plan on)
-    assert all(r["device"] == "cuda" and r["save-buffer"] is True for r in runs)
+    runs = commands("smoke", "--", "--device", "cuda", "--torch-deterministic")  # (unplanned: no CUDA to plan on)
+    assert all(r["device"] == "cuda" and r["torch-deterministic"] is True for r in runs)
 
 
 def test_seeds_pack_into_processes_of_k(tmp_path):
@@ -289,6 +301,9 @@ def test_seeds_resume_together_only_from_one_step(tmp_path):
     assert groups == [(1, 2, True), (3, 1, True), (4, 1, False)]
 
 
+STUB_LOG = "# kit commit unknown\nstub ran\n"  # a run.log of the fake kit (no git checkout) after a stub's process
+
+
 @pytest.fixture
 def fake_kit(tmp_path):
     """A copy of run.sh beside a python stub (its $PYTHON) that, instead of training, writes its arguments to
@@ -312,7 +327,7 @@ def test_local_run_skips_resumes_and_moves_aside(fake_kit, tmp_path):
     write_run(Path(f"{d}1"), 2000, 2000)
     write_run(Path(f"{d}2"), 1000, 2000, checkpoint=True)
     write_run(Path(f"{d}3"), 1000, 2000)
-    result = run_sh("smoke", "--seeds", 4, "--jobs", 2, "--output-dir", out, "--", "--no-check-resources",
+    result = run_sh("smoke", "--seeds", 4, "--jobs", 2, "--output-dir", out, "--no-plan",
                     script=fake_kit / "run.sh",  # (the stub cannot plan the grid)
                     env={"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(fake_kit / ".venv" / "bin" / "python")})
     assert "4 runs in 1 processes: 1 finished before, 3 started, 0 processes failed or stopped" in result.stdout
@@ -321,9 +336,64 @@ def test_local_run_skips_resumes_and_moves_aside(fake_kit, tmp_path):
     assert ran["seed-2"][-2:] == ["--resume", f"{d}{{seed}}/model.pt"] and "--resume" not in ran["seed-3"]
     assert ran["seed-3"][ran["seed-3"].index("--num-seeds") + 1] == "2"
     assert len(list(out.glob("smoke__Pendulum-v1__ddpgpp__s3.stale-*"))) == 1
-    assert (Path(f"{d}3") / "run.log").read_text() == (Path(f"{d}4") / "run.log").read_text() == "stub ran\n"
-    assert (Path(f"{d}2") / "run.log").read_text() == "stub ran\n"
+    assert (Path(f"{d}3") / "run.log").read_text() == (Path(f"{d}4") / "run.log").read_text() == STUB_LOG
+    assert (Path(f"{d}2") / "run.log").read_text() == STUB_LOG
     assert ran["seed-3"][0].endswith("kit/ddpgpp.py")
+
+
+def git(folder, *args):
+    """git -C folder args, which must succeed; its output."""
+    result = run_child(["git", "-C", str(folder), "-c", "user.name=kit", "-c", "user.email=kit@localhost", *args], 30)
+    assert result.returncode == 0, result.stderr
+    return result.stdout.strip()
+
+
+def commit_all(folder):
+    """Every file under folder committed (folder a git checkout, made so if need be); the commit's sha."""
+    git(folder, "init", "-q")
+    git(folder, "add", "-A")
+    git(folder, "commit", "-q", "-m", "kit")
+    return git(folder, "rev-parse", "HEAD")
+
+
+@pytest.mark.parametrize("checkout", ["its own", "none", "a folder's above it"])
+def test_each_process_start_records_the_kits_commit_in_its_run_log(fake_kit, tmp_path, checkout):
+    """Each process run.sh starts, here and as an array task, first writes "# kit commit SHA" into each of its seeds'
+    run.log: the kit's commit as it starts (a commit between the start and a resume shows), where the kit is a git
+    checkout of its own; else "unknown" (no checkout, or a kit inside another one's folders)."""
+    out, folder = tmp_path / "runs", tmp_path / "runs" / "smoke__Pendulum-v1__ddpgpp__s1"
+    env = {"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(fake_kit / ".venv" / "bin" / "python")}
+    commits = {"its own": lambda: commit_all(fake_kit), "none": lambda: "unknown",
+               "a folder's above it": lambda: commit_all(tmp_path) and "unknown"}[checkout]
+    args = ["smoke", "--seeds", 1, "--output-dir", out, "--no-plan"]
+    first = commits()
+    run_sh(*args, script=fake_kit / "run.sh", env=env)
+    assert (folder / "run.log").read_text() == f"# kit commit {first}\nstub ran\n"
+    (folder / "model.pt").write_text("checkpoint")  # (so that the next process resumes it)
+    (fake_kit / "run.sh").write_text((fake_kit / "run.sh").read_text() + "# an edit\n")
+    second = commits()
+    assert (first == second) == (checkout != "its own")
+    run_sh(*args, script=fake_kit / "run.sh", env=env)
+    task = tmp_path / "task.sh"
+    task.write_text(run_sh(*args, "--slurm", "--dry-run", script=fake_kit / "run.sh", env=env).stdout)
+    assert run_child(["bash", str(task)], 30, env={**os.environ, **env, "SLURM_ARRAY_TASK_ID": "0"}).returncode == 0
+    logged = [f"# kit commit {commit}\nstub ran\n" for commit in (first, second, second)]
+    assert (folder / "run.log").read_text() == "".join(logged)
+    resumed = tmp_path / "args" / "seed-1"  # (the array task's, as the second's)
+    assert resumed.read_text().split()[-2:] == ["--resume", str(out / "smoke__Pendulum-v1__ddpgpp__s{seed}/model.pt")]
+
+
+def test_no_plan_runs_the_grid_unsized(tmp_path):
+    """--no-plan: no planner runs (here a file whose plan would fail), no process is sized: the commands alone, and an
+    sbatch script without --mem unless one is given."""
+    script = kit_with(tmp_path, "def plan(argv):\n    raise RuntimeError('no room')\n")
+    dry = run_sh("smoke", "--dry-run", "--no-plan", "--output-dir", tmp_path / "runs", script=script).stdout
+    assert [line for line in dry.splitlines() if line.startswith("#")] == [] and dry.count("ddpgpp.py") == 1
+    assert "cannot plan the grid" in run_sh("smoke", "--dry-run", script=script, check=False).stderr  # (planned)
+    sbatch = run_sh("smoke", "--slurm", "--dry-run", "--no-plan", script=script).stdout.splitlines()
+    assert not [line for line in sbatch if line.startswith("#SBATCH --mem")]
+    assert "#SBATCH --mem=2G" in run_sh("smoke", "--slurm", "--dry-run", "--no-plan", "--mem", "2G",
+                                        script=script).stdout.splitlines()
 
 
 def test_the_python_it_runs(fake_kit, tmp_path):
@@ -337,7 +407,7 @@ def test_the_python_it_runs(fake_kit, tmp_path):
 
     def python(**env):
         result = run_child(["bash", str(fake_kit / "run.sh"), "smoke", "--dry-run", "--output-dir", str(tmp_path),
-                            "--", "--no-check-resources"], 60, env={**plain, **env}, cwd=tmp_path)  # (stubs: no plan)
+                            "--no-plan"], 60, env={**plain, **env}, cwd=tmp_path)  # (stubs: no plan)
         return shlex.split(result.stdout.splitlines()[-1])[0]
 
     assert python(PYTHON="/opt/some/python", VIRTUAL_ENV=str(venv)) == "/opt/some/python"
@@ -355,16 +425,17 @@ def test_sbatch_script(tmp_path, per_process, tasks):
     """One array task per process of --seeds-per-process seeds, each a launch_pack line with the run folder
     template, its seeds and the command, run by the interpreter run.sh was given."""
     script = run_sh("table1", "--seeds", 2, "--slurm", "--dry-run", "--output-dir", tmp_path, "--partition", "gpu",
-                    "--time", "12:00:00", "--mem", "8G", "--account", "rl", "--cpus-per-task", 4,
+                    "--time", "12:00:00", "--mem", "16G", "--account", "rl", "--cpus-per-task", 4,
                     "--seeds-per-process", per_process).stdout
     lines = script.splitlines()
     assert lines[0] == "#!/usr/bin/env bash"
     for line in (f"#SBATCH --array=0-{tasks - 1}", "#SBATCH --signal=B:TERM@300", "#SBATCH --requeue",
-                 "#SBATCH --partition=gpu", "#SBATCH --time=12:00:00", "#SBATCH --mem=8G", "#SBATCH --account=rl",
+                 "#SBATCH --partition=gpu", "#SBATCH --time=12:00:00", "#SBATCH --mem=16G", "#SBATCH --account=rl",
                  "#SBATCH --cpus-per-task=4",
                  f"#SBATCH --output={tmp_path}/slurm-%A_%a.out"):
         assert line in lines
-    assert "launch_pack ()" in script and "tee -ia" in script
+    assert "launch_pack ()" in script and "kit_commit ()" in script and "tee -ia" in script
+    assert f"KIT={shlex.quote(str(ROOT))}" in lines  # (kit_commit's folder)
     found = [line.strip() for line in lines if line.strip()[:1].isdigit() and ") launch_pack " in line]
     assert [int(t.split(")")[0]) for t in found] == list(range(tasks))
     seeds = set()
@@ -392,12 +463,21 @@ def test_sbatch_task_skips_a_finished_run(tmp_path):
     assert result.returncode == 0 and "skip" in result.stdout and "finished" in result.stdout
 
 
-def test_help_test_bench_and_errors(fake_kit, tmp_path):
+# The files' flags that went with the one-file checkpoint (issue 57): run.sh names none of them, nor its help
+GONE = ("--no-save-buffer", "--save-buffer", "--no-check-resources", "--check-resources", "--capture-video",
+        "--compile", "--cudagraphs")
+
+
+def test_help_test_bench_and_errors(fake_kit, tmp_path, td3):
     text = run_sh("--help").stdout
     for word in ("table1", "delay", "propensity", "adroit", "ablation", "quick", "smoke", "test", "bench", "--seeds",
                  "--steps", "--env", "--env-version", "--jobs", "--output-dir", "--dry-run", "--slurm", "--partition",
-                 "--time", "--mem", "--account", "--cpus-per-task", "run.log", "mid", "--seeds-per-process", "$PYTHON"):
+                 "--time", "--mem", "--account", "--cpus-per-task", "run.log", "mid", "--seeds-per-process", "$PYTHON",
+                 "--no-plan", "# kit commit"):
         assert word in text
+    assert [flag for flag in GONE if re.search(f"{flag}\\b", RUN_SH.read_text())] == []
+    advised = [flag for example in re.findall(r"-- (--[^)]*)", text) for flag in re.findall(r"--[a-z-]+", example)]
+    assert advised and set(advised) <= {f"--{name.replace('_', '-')}" for name in td3.Args.__dataclass_fields__}
     bench = run_sh("bench", "--bogus", check=False)
     assert bench.returncode == 1 and "bench takes" in bench.stderr
     bench = run_sh("bench", "--against", tmp_path, check=False)  # a folder without the kit's files
@@ -477,12 +557,14 @@ def test_bench_against_another_checkout_gives_each_configurations_ratio(tmp_path
         assert cells[1].strip() == "100" and all(0 < float(c.split()[0]) < math.inf for c in cells[2:4]), cells
 
 
-# The smoke grid's process (Pendulum-v1, ddpgpp, hidden 256, 2 seeds, 2000 steps), sized by hand: the buffer
+# The smoke grid's process (Pendulum-v1, ddpgpp, hidden 256, 2 seeds, 2000 steps), sized by hand: the buffers
 # 2 x 2000 rows x 36 bytes; per seed an actor 3-256-256-1 (67073 weights and biases) and two critics 4-256-256-1
-# (67329 each); memory = buffer + 3 x 4 bytes x parameters, disk = 8 x 4 bytes x parameters + the buffer twice (the
-# last checkpoint's rows and the next's).
+# (67329 each); memory = the buffers + one seed's rows (a checkpoint's clone) + 3 x 4 bytes x parameters (gradients,
+# Adam's moments); disk = each seed's model.pt (its rows, networks, targets and moments: 4 x 4 bytes x parameters)
+# twice, the last checkpoint's and the next's.
 SMOKE_PARAMS = 2 * (67073 + 2 * 67329)
-SMOKE_MEMORY, SMOKE_DISK = 2 * 2000 * 36 + 12 * SMOKE_PARAMS, 32 * SMOKE_PARAMS + 2 * 2 * 2000 * 36
+SMOKE_MEMORY = 2 * 2000 * 36 + 2000 * 36 + 12 * SMOKE_PARAMS
+SMOKE_DISK = 2 * (2 * 2000 * 36 + 16 * SMOKE_PARAMS)
 
 
 def test_dry_run_prints_each_processes_memory_and_disk(tmp_path):
@@ -491,11 +573,14 @@ def test_dry_run_prints_each_processes_memory_and_disk(tmp_path):
     assert "ddpgpp.py" in out[1] and not (tmp_path / "smoke__Pendulum-v1__ddpgpp__s1").exists()
 
 
-@pytest.mark.parametrize("mb, says", [  # (each process needs SMOKE_MEMORY, 5.0 MB)
-    (8, "running 1 processes at once, not 2: each needs up to 0.00 GB of memory, 0.01 GB free"),  # 1 fits in 0.9
+PEAK = f"{SMOKE_MEMORY / 1e9:.2f} GB"  # (5.1 MB)
+
+
+@pytest.mark.parametrize("mb, says", [  # (SLURM's MB are 2^20 bytes)
+    (8, f"running 1 processes at once, not 2: each needs up to {PEAK} of memory, {8 * 2**20 / 1e9:.2f} GB free"),
     (20, None),  # both fit
-    (5, "a process of this grid needs 0.00 GB of memory at its peak, over 90 % of the 0.01 GB free: use fewer "
-        "--seeds-per-process, or -- --buffer-size N")])
+    (5, f"a process of this grid needs {PEAK} of memory at its peak, over 90 % of the {5 * 2**20 / 1e9:.2f} GB free: "
+        "use fewer --seeds-per-process, or -- --buffer-size N")])
 def test_a_grid_runs_no_more_processes_at_once_than_fit(tmp_path, mb, says):
     """Two processes of the smoke grid's size (2 seeds each) at --jobs 2 on 4 CPUs, under a SLURM allocation of `mb`
     MB: the dry run says what the run would, gives each process the --threads of the number at once (4 alone, 2 each
@@ -540,15 +625,18 @@ def test_publish_keeps_the_records_with_relative_paths_and_what_eval_only_needs(
     """./run.sh publish RUN RESULTS: RESULTS/runs/RUN gets the run's metrics.csv and its config.json with every path
     relative to the repository (RESULTS's parent), a resume's too: its --output-dir as results/runs, its file by name;
     RESULTS/policies/RUN.pt the final actor and its metadata alone (no buffer, critics, targets or optimizer state), the
-    CPU's kind and a probe, which --eval-only evaluates to the run's logged final return, seeded from the policy's seed.
-    A folder that is not a finished run, or a record naming a path outside its run's folder and the kit, is refused in
-    one line."""
+    CPU's kind and a probe, which --eval-only evaluates to the run's logged final return, seeded from the policy's seed;
+    the config's "git_commit" the one run.sh logged as the run started, "git_commits" each one, as it resumed at
+    another. A folder that is not a finished run, or a record naming a path outside its run's folder and the kit, is
+    refused in one line."""
     flags = ["--env", "Pendulum-v1", "--hidden-size", "32", "--batch-size", "32", "--threads", "1",
              "--eval-episodes", "2", "--seed", "7", "--learning-starts", "300"]
     out, results = tmp_path / "elsewhere" / "runs", tmp_path / "results"
     for steps, more in ((400, ["--output-dir", str(out), "--run-name", "r"]), (600, ["--resume", f"{out}/r/model.pt"])):
         run = run_child([sys.executable, str(ROOT / "td3.py"), *flags, "--total-timesteps", str(steps), *more], 120)
         assert run.returncode == 0, run.stderr
+    shas = ["a1" * 20, "b2" * 20]  # (a start at one commit, a resume at another, as run.sh logs them)
+    (out / "r" / "run.log").write_text(f"# kit commit {shas[0]}\nstarted\n# kit commit {shas[1]}\nresumed\n")
     stdout = run_sh("publish", out / "r", results).stdout
     policy = results / "policies" / "r.pt"
     book = json.loads((results / "policies" / "portable.json").read_text())
@@ -561,6 +649,7 @@ def test_publish_keeps_the_records_with_relative_paths_and_what_eval_only_needs(
     config = json.loads((results / "runs" / "r" / "config.json").read_text())
     assert (results / "runs" / "r" / "metrics.csv").read_bytes() == (out / "r" / "metrics.csv").read_bytes()
     assert config["argv"][0] == config["resumes"][0]["argv"][0] == "td3.py" and len(config["resumes"]) == 1
+    assert config["git_commit"] == shas[0] and config["git_commits"] == shas
     assert config["args"]["output_dir"] == "results/runs"  # (a resume's is unused: its --resume names the folder)
     assert config["resumes"][0]["args"]["resume"] == "results/runs/r/model.pt"
     assert "results/runs/r/model.pt" in config["resumes"][0]["argv"] and str(tmp_path) not in json.dumps(config)
@@ -581,6 +670,17 @@ def test_publish_keeps_the_records_with_relative_paths_and_what_eval_only_needs(
     for folder, reason in ((out / "r", f"{out / 'r'}/config.json names /x.pt, outside its run's folder and the kit"),
                            (tmp_path, f"{tmp_path} is not a run folder with config.json, metrics.csv and model.pt")):
         assert_refused("publish", folder, results, says=reason)
+
+
+@pytest.mark.parametrize("log, recorded", [
+    (None, {}), ("# kit commit unknown\nstub ran\n", {}), ("ran\n# kit commit 1234567\n", {"git_commit": "1234567"}),
+    (f"# kit commit {'c' * 40}\nran\n# kit commit {'c' * 40}\nresumed\n", {"git_commit": "c" * 40})])
+def test_publish_records_the_commit_that_run_sh_logged_as_the_run_started(tmp_path, monkeypatch, log, recorded):
+    """The commit of the first "# kit commit SHA" line of run.log, every one only where they differ; none where run.log
+    names none (no run.log: a file run alone; "unknown": a kit that was no git checkout)."""
+    if log is not None:
+        (tmp_path / "run.log").write_text(log)
+    assert tool("publish", monkeypatch).commits(tmp_path) == recorded
 
 
 # A grid that no disk holds: smoke's seeds with 10^13-row buffers (720 TB of checkpoints), sized and never run
@@ -698,7 +798,7 @@ def test_a_second_run_sh_of_one_grid_is_refused_while_the_first_runs(fake_kit, t
     out, stub = tmp_path / "runs", fake_kit / ".venv" / "bin" / "python"
     go = tmp_path / "go"  # (the first's run waits for it)
     env = {"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(stub), "STUB_UNTIL": str(go)}
-    cmd = ["bash", str(fake_kit / "run.sh"), "smoke", "--output-dir", str(out), "--", "--no-check-resources"]
+    cmd = ["bash", str(fake_kit / "run.sh"), "smoke", "--output-dir", str(out), "--no-plan"]
     with Child(cmd, env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as first:
         wait_until((tmp_path / "args" / "seed-1").exists, 30, "start of the first one's process of the grid", first)
         lock = out / ".run.sh-smoke.lock"
@@ -715,7 +815,7 @@ def test_a_second_run_sh_of_one_grid_is_refused_while_the_first_runs(fake_kit, t
         stdout, stderr = first.collect(60)
     assert first.returncode == 0, stderr
     assert "smoke: 2 runs in 1 processes: 0 finished before, 2 started, 0 processes failed" in stdout
-    assert [(folder / "run.log").read_text() for folder in seeds] == ["stub ran\n"] * 2
+    assert [(folder / "run.log").read_text() for folder in seeds] == [STUB_LOG] * 2
     assert sorted(p.name for p in (tmp_path / "args").iterdir()) == ["seed-1"]
 
 
@@ -730,7 +830,7 @@ def test_a_folder_whose_lock_a_run_holds_is_left_as_it_is(fake_kit, tmp_path, st
               checkpoint=state == "resume")
     env = {"OUT_ARGS": str(tmp_path / "args"), "PYTHON": str(stub)}
     script = tmp_path / "job.sh"
-    script.write_text(run_sh("smoke", "--slurm", "--dry-run", "--output-dir", out, "--", "--no-check-resources",
+    script.write_text(run_sh("smoke", "--slurm", "--dry-run", "--output-dir", out, "--no-plan",
                              script=fake_kit / "run.sh", env=env).stdout)
     says = f"run.sh: error: {folder} is in use: its .lock is held by pid {os.getpid()} on {socket.gethostname()}; " \
            "left as it is"
@@ -740,8 +840,8 @@ def test_a_folder_whose_lock_a_run_holds_is_left_as_it_is(fake_kit, tmp_path, st
             if how == "slurm task":
                 result = run_child(["bash", str(script)], 60, env={**os.environ, **env, "SLURM_ARRAY_TASK_ID": "0"})
             else:
-                result = run_sh("smoke", *(["--dry-run"] if how == "dry run" else []), "--output-dir", out, "--",
-                                "--no-check-resources", script=fake_kit / "run.sh", env=env, check=False)
+                result = run_sh("smoke", *(["--dry-run"] if how == "dry run" else []), "--output-dir", out,
+                                "--no-plan", script=fake_kit / "run.sh", env=env, check=False)
             assert result.returncode == 1 and says in result.stderr.splitlines(), (how, result.stderr)
             assert files_of(folder) == held and not list((tmp_path / "args").iterdir()), how
             if how == "run":
@@ -754,9 +854,8 @@ def test_a_folder_whose_lock_a_run_holds_is_left_as_it_is(fake_kit, tmp_path, st
 def smoke_grid_started(fake_kit, tmp_path, env, started):
     """`run.sh smoke` of the fake kit, a Child for the with block (its group killed as the block ends), once
     tmp_path/args/<started> exists."""
-    with Child(["bash", str(fake_kit / "run.sh"), "smoke", "--output-dir", str(tmp_path / "runs"), "--",
-                "--no-check-resources"], env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-               text=True) as run:
+    with Child(["bash", str(fake_kit / "run.sh"), "smoke", "--output-dir", str(tmp_path / "runs"), "--no-plan"],
+               env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as run:
         wait_until((tmp_path / "args" / started).exists, 30, f"args/{started} of the grid's first process", run)
         yield run
 
@@ -787,8 +886,92 @@ def test_a_sigterm_to_the_whole_process_group_still_logs_the_runs_last_words(fak
                             "started") as run:
         # the run's first words in both logs: tee has started, and set itself to ignore the signal (what a fixed
         # sleep stood for)
-        wait_until(lambda: all(log.exists() and log.read_text() == "stub ran\n" for log in logs), 30,
+        wait_until(lambda: all(log.exists() and log.read_text() == STUB_LOG for log in logs), 30,
                    "'stub ran' in both run.logs", run)
         os.killpg(run.pid, signal.SIGTERM)
         run.collect(60)
-    assert [log.read_text() for log in logs] == ["stub ran\nstopped by SIGTERM\n"] * 2
+    assert [log.read_text() for log in logs] == [STUB_LOG + "stopped by SIGTERM\n"] * 2
+
+
+# ---------------------------------------------------------------------------------------------
+# tools/video.py: a GIF of a checkpoint's first evaluation episode
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture
+def pendulum_policy(td3, tmp_path):
+    """A td3.py run's model.pt on InvertedPendulum-v4 (MuJoCo; an untrained policy's episodes end within tens of
+    steps) and its logged final eval return, that of one episode, seeded 101."""
+    td3.main(["--env", "InvertedPendulum-v4", "--hidden-size", "32", "--batch-size", "1", "--threads", "1",
+              "--total-timesteps", "2", "--learning-starts", "1", "--eval-every", "2", "--eval-episodes", "1",
+              "--output-dir", str(tmp_path / "runs"), "--run-name", "r"])
+    return tmp_path / "runs" / "r" / "model.pt", float(read_metrics(tmp_path / "runs" / "r" / "metrics.csv")[-1][
+        "eval_return"])
+
+
+def video(*args, gl):
+    """tools/video.py with args, MUJOCO_GL=gl (None: unset, its default egl)."""
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"} | ({} if gl is None else {"MUJOCO_GL": gl})
+    return run_child([sys.executable, str(ROOT / "tools" / "video.py"), *map(str, args)], 120, env=env)
+
+
+def filmed(result, gif, episode_return, seed):
+    """Whether video.py wrote its GIF (status 0, its line naming the episode's return, seed and frames: under 2 MB,
+    half of MuJoCo's 480 x 480 frames, at most 64 colours each) or, that failing, said in one line that no renderer
+    started (status 1, no GIF)."""
+    if result.returncode == 1 and re.fullmatch(r"video\.py: no video: .*MUJOCO_GL.*\n", result.stderr):
+        assert result.stdout == "" and not gif.exists()
+        return False
+    import imageio.v3 as iio
+    frames = iio.imread(gif, index=None)
+    said = (f"GIF of an episode of return {episode_return:.2f} (td3, InvertedPendulum-v4, seed {seed}: episode seed "
+            f"{seed + 100}) written to {gif}: {len(frames)} of {len(frames)} frames, {gif.stat().st_size / 1e6:.2f} MB")
+    assert result.returncode == 0 and result.stdout.splitlines() == [said], result.stdout + result.stderr
+    assert gif.stat().st_size < 2_000_000 and frames.shape[1:] == (240, 240, 3)
+    assert max(len(np.unique(frame.reshape(-1, 3), axis=0)) for frame in frames) <= 64
+    return True
+
+
+@pytest.mark.parametrize("gl", [None, "osmesa", "nosuchgl"])
+def test_video_films_the_first_evaluation_episode_or_says_why_not_in_one_line(td3, pendulum_policy, gl):
+    """python tools/video.py CHECKPOINT: its GIF beside it in videos/, of the episode its run evaluated (the return
+    the run logged), or one line where no renderer starts: always for a MUJOCO_GL that MuJoCo does not know, and
+    for osmesa without its library; --seed S --out GIF films the episode seeded S + 100, which --eval-only with
+    --seed S returns."""
+    path, logged = pendulum_policy
+    gif = path.parent / "videos" / "model-seed1.gif"
+    rendered = filmed(video(path, gl=gl), gif, logged, 1)
+    if gl == "nosuchgl" or gl == "osmesa" and not ctypes.util.find_library("OSMesa"):
+        assert not rendered, f"a GIF with MUJOCO_GL={gl}"
+    if rendered:
+        other = td3.main(["--env", "InvertedPendulum-v4", "--hidden-size", "32", "--eval-only", "--eval-episodes",
+                          "1", "--checkpoint", str(path), "--seed", "4"])["eval_return"]
+        gif = path.parent / "a.gif"
+        assert filmed(video(path, "--seed", 4, "--out", gif, gl=gl), gif, other, 4)
+
+
+def test_video_says_in_one_line_what_it_lacks(pendulum_policy, tmp_path, monkeypatch):
+    """Without imageio (an optional package), and for a checkpoint it cannot read: one line each."""
+    tools_video = tool("video", monkeypatch)
+    with pytest.raises(SystemExit) as stopped:
+        tools_video.video(tmp_path / "nothing.pt")
+    assert stopped.value.code.startswith(f"video.py: cannot read checkpoint {tmp_path / 'nothing.pt'}: ")
+    find = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "imageio" else find(name, *a))
+    with pytest.raises(SystemExit) as stopped:
+        tools_video.video(pendulum_policy[0])
+    assert stopped.value.code == ("video.py: needs the imageio package, which the kit does not install: pip install "
+                                  "imageio")
+
+
+def test_video_films_from_the_track_camera_where_the_model_has_one(td3, monkeypatch):
+    """HalfCheetah's model has a "track" camera, which follows the body: the env video.py makes (through the file's
+    make_env, keeping every frame) films from it, not from gymnasium's default; InvertedPendulum's, without one,
+    from the default."""
+    import gymnasium
+    tools_video = tool("video", monkeypatch)
+    for env_id in ("HalfCheetah-v4", "InvertedPendulum-v4"):
+        env, default = tools_video.rendering_env(td3, env_id), gymnasium.make(env_id, render_mode="rgb_array").unwrapped
+        model, camera = env.unwrapped.model, env.unwrapped.mujoco_renderer.camera_id
+        tracks = "track" in [model.camera(i).name for i in range(model.ncam)]
+        assert tracks == (env_id == "HalfCheetah-v4") and env.render_mode == "rgb_array_list"
+        assert camera == (model.camera("track").id if tracks else default.mujoco_renderer.camera_id)
+        assert tracks != (camera == default.mujoco_renderer.camera_id)  # (gymnasium's default is not the track one)

@@ -150,6 +150,14 @@ def wait_for(job, env, idle_seconds):
     return False
 
 
+def kit_commit():
+    """What run.sh logs as the kit's commit: HEAD where ROOT is a git checkout of its own, else unknown."""
+    top = run_child(["git", "-C", str(ROOT), "rev-parse", "--show-toplevel"], 30)
+    if top.returncode or Path(top.stdout.strip()).resolve() != ROOT.resolve():
+        return "unknown"
+    return run_child(["git", "-C", str(ROOT), "rev-parse", "HEAD"], 30).stdout.strip()
+
+
 def submit(out, env):
     result = run_child(["bash", str(ROOT / "run.sh"), "smoke", "--slurm", "--output-dir", str(out), "--",
                         "--eval-episodes", "2"], 60, env={**env, "PYTHON": sys.executable})
@@ -183,9 +191,10 @@ def test_slurm_array_runs_and_skips(slurm, tmp_path):
         header, last = rows[0].split(","), rows[-1].split(",")
         assert last[0] == "2000" and last[header.index("eval_return")] != "", logs
     assert requeue.returncode == 0, requeue.stderr
-    for seed in (1, 2):
+    for seed in (1, 2):  # each process of the task (its start, its requeued resume) logged the kit's commit first
         log = (out / f"smoke__Pendulum-v1__ddpgpp__s{seed}" / "run.log").read_text()
         assert re.search(r"resumed .* at step [1-9]", log), logs
+        assert log.startswith("# kit commit ") and re.findall(r"^# kit commit (.*)$", log, re.M) == [kit_commit()] * 2
     # submitted again, the task finds both seeds finished and skips them
     again = submit(out, slurm)
     assert wait_for(again, slurm, 60)

@@ -187,12 +187,12 @@ def per_seed_streams(med):
     for k in A.ks:
         rngs, shared = [torch.Generator().manual_seed(s) for s in range(k)], torch.Generator().manual_seed(0)
 
-        def per_seed():
+        def per_seed(rngs=rngs):
             torch.stack([torch.randint(1000, (100,), generator=g) for g in rngs])
             torch.stack([torch.randn((3,), generator=g) for g in rngs])
             torch.stack([torch.randn((100, 3), generator=g) for g in rngs])
 
-        def one_stream():
+        def one_stream(k=k, shared=shared):
             torch.randint(1000, (k, 100), generator=shared)
             torch.randn(k, 3, generator=shared)
             torch.randn(k, 100, 3, generator=shared)

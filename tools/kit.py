@@ -1,4 +1,5 @@
-"""What run.sh's Python tools share: the kit's packages checked in one line, and an algorithm file imported by path.
+"""What run.sh's Python tools share: the kit's packages checked in one line, an algorithm file imported by path, and
+a checkpoint's actor made through its file.
 
 Plain Python 3 without the kit's packages, so that a Python that lacks them is told so in one line."""
 import importlib.util
@@ -33,3 +34,25 @@ def load(file, prefix="kit"):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def quiet():
+    """Warnings off for a tool that makes the files' envs: gymnasium's ("v4 is out of date"), and MuJoCo's, which it
+    prints itself (a model's deprecated attribute) until a file's make_env hands them to Python's warnings."""
+    import warnings
+
+    import mujoco
+    warnings.simplefilter("ignore")
+    mujoco.set_mju_user_warning(lambda text: None)
+
+
+def actor(module, ckpt, space):
+    """The actor of a checkpoint (a run's model.pt or a published policy, loaded) as its file `module` makes it, for
+    the env's action space `space`, its weights the checkpoint's: one seed, for module.act and module.evaluate."""
+    import torch
+    net = module.Actor(ckpt["obs_dim"], ckpt["act_dim"], ckpt["hidden_size"], space.low, space.high,
+                       [torch.Generator().manual_seed(0)])
+    with torch.no_grad():
+        for name, t in net.named_parameters():
+            t[0] = ckpt["actor"][name]
+    return net

@@ -2,7 +2,9 @@
 
 RESULTS_DIR/runs/<run>/ gets its metrics.csv and its config.json with every path in it named relative to the
 repository (RESULTS_DIR's parent): the run's own folder as RESULTS_DIR/runs, the algorithm file by its name, so that
-the record means the same on any machine. RESULTS_DIR/policies/<run>.pt gets its final policy: what --eval-only needs
+the record means the same on any machine, and "git_commit": the kit's commit that started the run, from run.sh's
+"# kit commit SHA" lines in its run.log (with "git_commits", every one in order, where its resumes ran another; left
+out where run.log names none). RESULTS_DIR/policies/<run>.pt gets its final policy: what --eval-only needs
 (the actor and its metadata; no buffer, critics or optimizer state), small enough to commit, with the kind of CPU that
 made its final evaluation ("cpu") and a probe: the first PROBE observations of that evaluation's first episode, run
 here, and the actions the policy takes at them, which any CPU reproduces to float tolerance; RESULTS_DIR/policies/
@@ -64,17 +66,21 @@ def relative_config(config, runs, where=None):
     return {**segment(config), **({"resumes": [segment(r) for r in config["resumes"]]} if "resumes" in config else {})}
 
 
+def commits(run):
+    """{"git_commit": the commit run.sh's first "# kit commit SHA" line in run/run.log names, and "git_commits": each
+    one in order where a resume ran another}; {} where it names none (no run.log, a kit that was no git checkout)."""
+    text = (run / "run.log").read_text(errors="replace") if (run / "run.log").is_file() else ""
+    found = re.findall(r"^# kit commit ([0-9a-f]{7,64})$", text, re.M)  # ("unknown": no commit to name)
+    return {} if not found else {"git_commit": found[0], **({"git_commits": list(dict.fromkeys(found))}
+                                                            if len(set(found)) > 1 else {})}
+
+
 def probe(ckpt):
     """The first PROBE observations of the final evaluation's first episode (seeded seed + 100), run here with the
     policy, and its actions at them: {"obs", "actions"} as float32 arrays."""
     module = kit.load(ckpt["algo"])
     env = module.make_env(ckpt["env"])
-    space = env.action_space
-    actor = module.Actor(ckpt["obs_dim"], ckpt["act_dim"], ckpt["hidden_size"], space.low, space.high,
-                         [torch.Generator().manual_seed(0)])
-    with torch.no_grad():
-        for name, t in actor.named_parameters():
-            t[0] = ckpt["actor"][name]
+    actor = kit.actor(module, ckpt, env.action_space)
     obs, observations, actions = env.reset(seed=ckpt["seed"] + 100)[0], [], []
     while len(observations) < PROBE:
         action = module.act(actor, obs[None])[0]
@@ -92,6 +98,7 @@ def publish(run, results):
         raise SystemExit(f"run.sh: error: {run} is not a run folder with config.json, metrics.csv and model.pt")
     config = relative_config(json.loads((run / "config.json").read_text()), f"{results.name}/runs",
                              str(run.resolve().parent))
+    config = {**config, **commits(run)}
     left = absolute_paths(config)
     if left:
         raise SystemExit(f"run.sh: error: {run}/config.json names {left[0]}, outside its run's folder and the kit")
