@@ -661,7 +661,7 @@ def propensity_tables(cells, envs, labels, cell, at, footnote):
     if not keys:
         return []
     envs = {env: steps for env, steps in envs.items() if env in {e for e, _ in keys}}
-    labels = [label for label in labels if label in {l for _, l in keys}]
+    labels = [label for label in labels if label in {name for _, name in keys}]
     lines = []
     for column, title, what, _ in PROPENSITY:
         lines += table(f"{title}, last 10 % of steps{at}", f"{what}. Mean of the run's rows of metrics.csv in the last "

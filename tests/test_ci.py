@@ -48,3 +48,14 @@ def test_each_expected_outcome_names_the_test_file_whose_reason_it_matches():
         name = why.split(":", 1)[0]
         literal = re.split(r"\.\*|\$", pattern.lstrip("^"))[0].replace("\\", "")
         assert literal and literal in (ROOT / "tests" / f"{name}.py").read_text(), pattern
+
+
+def test_ci_lints_the_project_with_pyflakes_and_pycodestyle_at_its_line_length_and_the_project_is_clean():
+    """.ci/run runs ruff with the committed ruff.toml, which selects pyflakes (F) and pycodestyle's errors (E) at the
+    line length the project keeps (120); the project passes it."""
+    import tomllib
+    config = tomllib.loads((ROOT / "ruff.toml").read_text())
+    assert config["line-length"] == 120 and {"E", "F"} <= set(config["lint"]["select"])
+    assert any(line.startswith("ruff check") for line in (ROOT / ".ci" / "run").read_text().splitlines())
+    result = run_child([sys.executable, "-m", "ruff", "check", "--no-cache", "."], 120, cwd=ROOT)
+    assert result.returncode == 0, result.stdout[-2000:]
