@@ -401,13 +401,13 @@ def parse_args(argv=None):
         domain = f" (in {f.metadata['domain']})" * bool(f.metadata["domain"])
         parser.add_argument("--" + f.name.replace("_", "-"), *["--env-id"] * (f.name == "env"), **kind,
                             default=argparse.SUPPRESS, help=f"{f.metadata['help']}{domain} (default: {f.default})")
-    given, saved, step = vars(parser.parse_args(argv)), {}, None
+    given, saved, step, algo = vars(parser.parse_args(argv)), {}, None, ALGO
     if given.get("resume"):
         path, seed = given["resume"], given.get("seed")
         pattern, files = re.escape(path).replace(re.escape("{seed}"), r"(\d+)"), glob.glob(path.replace("{seed}", "*"))
         found = [int(m[1]) for m in (re.fullmatch(pattern, p) for p in files) if m and "{seed}" in path]
         ckpt = load_checkpoint(path.replace("{seed}", str(seed if seed is not None else min(found, default="{seed}"))))
-        step = ckpt.get("step")
+        step, algo = ckpt.get("step"), ckpt.get("algo")
         saved = {k: v for k, v in ckpt.get("args", {}).items() if k in Args.__dataclass_fields__}
         saved = {**saved, "stop_after_step": 0, **({} if "{seed}" in path else {"seed": ckpt["seed"], "num_seeds": 1})}
     for key in sorted(k for k in set(given) & set(saved) - CHANGEABLE if given[k] != saved[k]):
@@ -439,7 +439,8 @@ def parse_args(argv=None):
                                                              f"the checkpoint's step ({step})"),
         *[(wanted and not importlib.util.find_spec(package), f"{name} needs the {package} package: pip install "
            f"{package}") for wanted, name, package in (
-              (a.tensorboard, "--tensorboard", "tensorboard"), (a.track, "--track", "wandb"))]]:
+              (a.tensorboard, "--tensorboard", "tensorboard"), (a.track, "--track", "wandb"))],
+        (algo != ALGO, f"checkpoint {a.resume} is for algo {algo!r}, this run has {ALGO!r}")]:
         if bad:
             fail(message)
     if a.total_timesteps == step:
@@ -483,23 +484,20 @@ def run_dirs(args, seeds):
 def run_folders(args, seeds, device, step):
     """Each seed's run folder made and held (flock on its .lock), its config.json and metrics.csv written (a resume's
     cut back to its step); until the block ends, SIGINT or SIGTERM sets run.signal (a second Ctrl-C exits at once)."""
-    import fcntl
     run = types.SimpleNamespace(args=args, seeds=seeds, folders=run_dirs(args, seeds), signal=None, step=step or None,
                                 started=time.time(), since=time.time(), since_step=step, last=[{} for _ in seeds])
     for folder, there in ((f, next(p for p in (f, *f.parents) if p.exists())) for f in run.folders):
+        if folder.is_dir():  # (one that another process writes: refused, naming it)
+            hold(folder)
         if not args.resume and any((folder / name).exists() for name in ("config.json", "metrics.csv")):
             fail(f"{folder} already holds a run: pass a new --run-name" + f", or --resume {folder / 'model.pt'}"
                  * (folder / "model.pt").exists())
         if not there.is_dir() or not os.access(there, os.W_OK):
             fail(f"cannot make the run folder {folder}: {there} is " + ("not writable" if there.is_dir() else "a file"))
     for folder in run.folders:  # every folder held before any is written
-        folder.mkdir(parents=True, exist_ok=True)
-        HELD.append(open(folder / ".lock", "a+"))
-        try:
-            fcntl.flock(HELD[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            fail(f"{folder} is in use by process {(folder / '.lock').read_text().strip()}: one writer a run folder")
-        HELD[-1].truncate(0), HELD[-1].write(f"{os.getpid()} {os.uname().nodename}\n"), HELD[-1].flush()
+        if not folder.is_dir():
+            folder.mkdir(parents=True)
+            hold(folder)
     for folder, seed in zip(run.folders, seeds):
         config, old = run_config(args, device, seed), json.loads((folder / "config.json").read_text()) if step else {}
         rows = [row for row in (folder / "metrics.csv").read_text().splitlines(True)[1:] if row.endswith("\n") and len(
@@ -537,6 +535,17 @@ def run_folders(args, seeds, device, step):
             close()
         while HELD:
             HELD.pop().close()
+
+
+def hold(folder):
+    """This process's flock on the folder's .lock, the file naming the process; one line naming another holder."""
+    import fcntl
+    HELD.append(open(folder / ".lock", "a+"))
+    try:
+        fcntl.flock(HELD[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fail(f"{folder} is in use by process {(folder / '.lock').read_text().strip()}: one writer a run folder")
+    HELD[-1].truncate(0), HELD[-1].write(f"{os.getpid()} {os.uname().nodename}\n"), HELD[-1].flush()
 
 
 def write(path, data, run, step=0, rename=True):
@@ -661,7 +670,8 @@ def finish(run, step):
     if run.signal:  # (exit status 1, a line that is no error)
         raise SystemExit(f"stopped by {run.signal} at step {step}; logs in {folders}; {kept(run)}")
     print(f"{'done' if step == run.args.total_timesteps else 'stopped (--stop-after-step)'} at step {step}: eval "
-          f"return {' '.join(f'{v:.2f}' for v in returns)}; logs in {folders}")
+          f"return {' '.join(f'{v:.2f}' for v in returns)}; logs in {folders}"
+          + f"; {kept(run)}" * (step < run.args.total_timesteps))
     return {"run_dirs": [str(d) for d in run.folders], "run_dir": str(run.folders[0]), "step": step,
             "eval_returns": returns, "eval_return": returns[0]}
 

@@ -77,7 +77,8 @@ def let_go():
     for module in LOADED:
         if getattr(module, "HELD", None):
             held.setdefault(module.__name__, []).extend(f.name for f in module.HELD)
-            module.release()
+            while module.HELD:
+                module.HELD.pop().close()
     return held
 
 

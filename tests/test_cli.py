@@ -1,6 +1,7 @@
-"""The command line of each file: --help, the defaults, the files a run writes, its training-return columns,
-torch's settings it makes, its tensorboard and W&B mirrors, --eval-only, one-line errors for bad input, a copy of the
-file running alone on the standard library, numpy, torch and gymnasium, and CPU determinism."""
+"""The command line of each file: --help, the defaults, the files a run writes (and nothing outside its run folder),
+its training-return and statistics' columns, torch's settings it makes, its tensorboard and W&B mirrors, --eval-only,
+one-line errors for bad input, a copy of the file running alone on the standard library, numpy, torch and gymnasium,
+and CPU determinism."""
 import ast
 import dataclasses
 import hashlib
@@ -17,7 +18,6 @@ import sys
 import types
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -27,12 +27,14 @@ from algo_helpers import (FAST, PAPER_DEFAULTS, error_of, load_ckpt, read_metric
 from conftest import ALGOS, KIT_DIR, ROOT, load
 
 # The flags of each file, read once at collection, so that no case is generated for a flag a file lacks
-FIELDS = {name: {f.name: f for f in dataclasses.fields(load(name).Flags)} for name in ALGOS}  # Args' and the rest
+FIELDS = {name: {f.name: f for f in dataclasses.fields(load(name).Args)} for name in ALGOS}
 
 # The columns of metrics.csv, as documented
 COLUMNS = ["step", "time", "sps", "train_return", "train_length", "train_episodes", "eval_return", "eval_std",
            "eval_success", "critic_loss", "actor_loss", "q_mean", "propensity_accuracy", "beta_mean",
            "beta_tilde_mean", "ess"]
+# What a run folder holds, and nothing else
+RUN_FILES = {"config.json", "metrics.csv", "model.pt", ".lock"}
 STEPS, STARTS, EPISODES = 300, 100, 2
 SHORT = [*FAST, "--total-timesteps", str(STEPS), "--learning-starts", str(STARTS), "--eval-every", str(STEPS),
          "--eval-episodes", str(EPISODES), "--log-every", "100"]
@@ -62,21 +64,26 @@ def assert_one_line_error(module, message, *words, paths=()):
         assert word in rest, (word, rest)
 
 
-def test_help_lists_every_flag_with_its_help_default_and_domain(algo, capsys, monkeypatch):
-    """--help exits 0 and gives every field of Args as a flag (a boolean with its --no- form too), each with its
-    whole help text, its domain where it has one, and its default."""
+def help_entries(module, capsys, monkeypatch):
+    """--help's options, each one line: its names, then its help (on the same line or the next); --help exits 0."""
     monkeypatch.setenv("COLUMNS", "1000")  # one line per flag
     with pytest.raises(SystemExit) as exit:
-        algo.main(["--help"])
+        module.main(["--help"])
     assert exit.value.code == 0
-    entries = []  # each option's lines joined: its names, then its help (on the same line or the next)
+    entries = []
     for line in capsys.readouterr().out.splitlines():
         if line.startswith("  -"):
             entries.append(line)
         elif entries and line.startswith("   "):
             entries[-1] += line
-    entries = [" ".join(entry.split()) for entry in entries]
-    for f in dataclasses.fields(algo.Flags):
+    return [" ".join(entry.split()) for entry in entries]
+
+
+def test_help_lists_every_flag_with_its_help_default_and_domain(algo, capsys, monkeypatch):
+    """--help exits 0 and gives every field of Args as a flag (a boolean with its --no- form too), each with its
+    whole help text, its domain where it has one, and its default."""
+    entries = help_entries(algo, capsys, monkeypatch)
+    for f in dataclasses.fields(algo.Args):
         flag = "--" + f.name.replace("_", "-")
         names = f"{flag}, --no-{flag[2:]}" if f.type is bool else f"{flag} {f.name.upper()}"
         [entry] = [entry for entry in entries if entry.startswith(names + " ") or entry.startswith(names + ",")]
@@ -111,7 +118,8 @@ def installed_version(package):
 def test_short_run_writes_config_metrics_and_model(algo, short_run):
     """A short Pendulum-v1 run writes config.json (flags, file hash, the installed torch, gymnasium, MuJoCo and numpy
     versions, the CPU's kind), metrics.csv (the documented columns, a row per --log-every with the final eval) and
-    model.pt (networks, optimizers, step)."""
+    model.pt (networks, optimizers, step, the run's flags, the replay buffer's filled rows), and nothing else but
+    its .lock."""
     result, run_dir = short_run(algo)
     assert result["step"] == STEPS and Path(result["run_dir"]) == run_dir
     config = json.loads((run_dir / "config.json").read_text())
@@ -126,14 +134,14 @@ def test_short_run_writes_config_metrics_and_model(algo, short_run):
     assert set(VERSIONED) <= set(config)
     assert {key: config.get(key) for key in VERSIONED} == {key: installed_version(key) for key in VERSIONED}
     assert config["python"] == sys.version.split()[0]
-    commit = run_child(["git", "-C", str(Path(algo.__file__).parent), "rev-parse", "HEAD"], 30).stdout.strip() or None
-    # (None where the file is not in a git checkout)
-    assert config["git_commit"] == commit
     assert float(rows[-1]["eval_return"]) == pytest.approx(result["eval_return"], rel=1e-5)
     ckpt = load_ckpt(run_dir / "model.pt")
     assert {"actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"} <= set(ckpt)
     assert (ckpt["algo"], ckpt["env"], ckpt["step"]) == (algo.ALGO, "Pendulum-v1", STEPS)
     assert ckpt["updates"] == STEPS - STARTS
+    assert ckpt["args"] == {key: v for key, v in config["args"].items() if key != "group"}
+    assert ckpt["buffer"]["added"] == STEPS and ckpt["buffer"]["rows"].shape == (STEPS, 2 * 3 + 1 + 2)  # Pendulum's
+    assert {p.name for p in run_dir.iterdir()} == RUN_FILES
     assert config["cpu"] == ckpt["cpu"] == algo.cpu_kind()  # the kind of CPU that ran it, in both records
 
 
@@ -143,11 +151,12 @@ def test_cpu_kind_names_the_cpus_make_model_and_torchs_instruction_set(algo, tmp
     block = ("processor\t: {}\nvendor_id\t: GenuineIntel\ncpu family\t: 6\nmodel\t\t: 143\n"
              "model name\t: Intel(R) Xeon(R)\nstepping\t: 8\nflags\t\t: fpu avx512f amx_tile\n")
     (tmp_path / "cpuinfo").write_text(block.format(0) + "\n" + block.format(1).replace("143", "85"))
-    monkeypatch.setattr(algo, "PROC", tmp_path)
     capability = torch.backends.cpu.get_cpu_capability()
-    assert algo.cpu_kind() == f"GenuineIntel family 6 model 143 stepping 8 (Intel(R) Xeon(R)), torch {capability}"
-    monkeypatch.setattr(algo, "PROC", tmp_path / "absent")
-    assert algo.cpu_kind() == f"{platform.processor()}, torch {capability}"
+    for cpuinfo, kind in ((tmp_path / "cpuinfo", "GenuineIntel family 6 model 143 stepping 8 (Intel(R) Xeon(R))"),
+                          (tmp_path / "absent", platform.processor())):  # (the file's Path, for /proc/cpuinfo)
+        monkeypatch.setattr(algo, "Path", lambda path, *more, info=cpuinfo: info if path == "/proc/cpuinfo"
+                            else Path(path, *more))
+        assert algo.cpu_kind() == f"{kind}, torch {capability}"
 
 
 def test_eval_only_reproduces_the_final_eval_return(algo, short_run):
@@ -388,6 +397,14 @@ def write_file(tmp_path):
     return str(path)
 
 
+def write_checkpoint(tmp_path):
+    """A checkpoint as much as parse_args reads of one (its flags, none, and seed): a case refused by the flags'
+    combination, not by an unreadable file."""
+    path = tmp_path / "model.pt"
+    torch.save({"args": {}, "seed": 1}, path)
+    return str(path)
+
+
 OTHER_CASES = [  # case, the flag it is about, flags (callables get tmp_path), words the message must contain
     ("env-unknown", "env", ["--env", "NoSuchEnv-v0"], ["unknown env", "NoSuchEnv-v0"]),
     ("env-discrete", "env", ["--env", "CartPole-v1"], ["CartPole-v1", "Discrete", "Box"]),
@@ -401,26 +418,26 @@ OTHER_CASES = [  # case, the flag it is about, flags (callables get tmp_path), w
     ("output-dir-file", "output_dir", ["--output-dir", write_file], ["a-file", "is a file"]),
     ("output-dir-below-file", "output_dir", ["--output-dir", lambda t: write_file(t) + "/runs"],
      ["a-file", "is a file"]),
-    ("resume-missing", "resume", ["--resume", "/nonexistent/model.pt"], ["/nonexistent/model.pt", "does not exist"]),
-    ("resume-folder", "resume", ["--resume", lambda t: str(t)], ["is not a file"]),
+    ("resume-missing", "resume", ["--resume", "/nonexistent/model.pt"], ["/nonexistent/model.pt", "No such file"]),
+    ("resume-folder", "resume", ["--resume", lambda t: str(t)], ["cannot read checkpoint", "Is a directory"]),
     ("resume-corrupt", "resume", ["--resume", write_corrupt], ["cannot read checkpoint", "corrupt.pt"]),
-    ("resume-with-eval-only", "resume", ["--resume", write_corrupt, "--eval-only", "--checkpoint", write_corrupt],
+    ("resume-group-missing", "resume", ["--resume", lambda t: str(t / "r{seed}" / "model.pt")],
+     ["cannot read checkpoint", "r{seed}", "No such file"]),
+    ("resume-with-eval-only", "resume", ["--resume", write_checkpoint, "--eval-only", "--checkpoint", write_corrupt],
      ["--eval-only", "--resume"]),
-    ("resume-seeds-without-template", "resume", ["--resume", write_corrupt, "--num-seeds", "2"], ["{seed}"]),
+    ("resume-seeds-without-template", "resume", ["--resume", write_checkpoint, "--num-seeds", "2"], ["{seed}"]),
     ("checkpoint-without-eval-only", "checkpoint", ["--checkpoint", write_corrupt], ["--checkpoint", "--eval-only"]),
     ("checkpoint-missing", "checkpoint", ["--eval-only", "--checkpoint", "/nonexistent/model.pt"],
      ["/nonexistent/model.pt"]),
     ("checkpoint-corrupt", "checkpoint", ["--eval-only", "--checkpoint", write_corrupt], ["cannot read checkpoint"]),
     ("eval-only-without-checkpoint", "eval_only", ["--eval-only"], ["--eval-only", "--checkpoint"]),
     ("eval-only-several-seeds", "eval_only", ["--eval-only", "--checkpoint", write_corrupt, "--num-seeds", "2"],
-     ["--num-seeds 1"]),
-    ("cudagraphs-without-compile", "cudagraphs", ["--cudagraphs"], ["--cudagraphs", "--compile"]),
+     ["--eval-only", "--num-seeds"]),
     ("tensorboard-missing", "tensorboard", ["--tensorboard"], ["tensorboard", "pip install"]),
     ("track-missing", "track", ["--track"], ["wandb", "pip install"]),
-    ("capture-video-missing", "capture_video", ["--capture-video"], ["--capture-video", "pip install"]),
 ]
-# The optional packages of these flags, hidden from the file in their cases (the video's writer: either)
-PACKAGES = {"tensorboard": {"tensorboard"}, "track": {"wandb"}, "capture_video": {"moviepy", "imageio"}}
+# The optional packages of these flags, hidden from the file in their cases
+PACKAGES = {"tensorboard": {"tensorboard"}, "track": {"wandb"}}
 CASES = {case: (flag_name, flags, words) for case, flag_name, flags, words in [*domain_cases(), *OTHER_CASES]}
 
 
@@ -432,7 +449,7 @@ def per_file(cases, flags_of):
 
 def test_every_numeric_flag_declares_the_specified_domain(algo):
     """The domains in Args are the specified ones (the cases below are built from the specification)."""
-    declared = {f.name: f.metadata["domain"] for f in dataclasses.fields(algo.Flags) if f.metadata["domain"]}
+    declared = {f.name: f.metadata["domain"] for f in dataclasses.fields(algo.Args) if f.metadata["domain"]}
     assert declared == {name: d for name, d in DOMAINS.items() if name in FIELDS[algo.ALGO]}
 
 
@@ -440,8 +457,8 @@ def test_every_flag_has_a_bad_input_case_or_takes_any_value(algo):
     """Each flag of each file is covered below: an out-of-domain value or a combination case, the malformed
     case (every flag), or it is free text."""
     covered = {flag_name for flag_name, _, _ in CASES.values()} | ANY_VALUE
-    booleans = {f.name for f in dataclasses.fields(algo.Flags) if f.type is bool}
-    assert {f.name for f in dataclasses.fields(algo.Flags)} - covered - booleans == set()
+    booleans = {f.name for f in dataclasses.fields(algo.Args) if f.type is bool}
+    assert {f.name for f in dataclasses.fields(algo.Args)} - covered - booleans == set()
 
 
 def resolve(flags, tmp_path):
@@ -488,7 +505,7 @@ def test_unknown_flags_and_free_text_flags(algo, tmp_path):
                                           (["--tau", "-1"], ["--tau", "(0, 1]"]),
                                           (["--output-dir", "FILE"], ["is a file"]),
                                           (["--eval-only", "--checkpoint", "/nonexistent/model.pt"],
-                                           ["does not exist"])],
+                                           ["/nonexistent/model.pt", "No such file"])],
                          ids=["malformed", "domain", "path", "checkpoint"])
 def test_a_refusal_is_one_line_on_stderr_and_exit_status_1(algo, flags, words, tmp_path):
     """In a real process: exit status 1, exactly one line on stderr, no traceback, nothing made."""
@@ -604,22 +621,30 @@ def test_refused_resume_leaves_the_run_untouched(algo, ddpg, td3, short_run, tmp
 # A copy of the file alone, on the standard library, numpy, torch and gymnasium; determinism
 # ---------------------------------------------------------------------------------------------
 ALLOWED = set(sys.stdlib_module_names) | {"numpy", "torch", "gymnasium"}
-# Imported only inside a function, behind a flag or a fallback (README: optional): ADROIT's envs, W&B, the video's
-# writer, and mujoco for its version in config.json
-OPTIONAL = {"gymnasium_robotics", "wandb", "moviepy", "imageio", "mujoco"}
+# Imported only inside a function, behind a flag or a fallback (README: optional): ADROIT's envs, W&B, and mujoco
+# (where installed, its warnings made Python's)
+OPTIONAL = {"gymnasium_robotics", "wandb", "mujoco"}
 # A sitecustomize for the copy's interpreter: any import the file itself makes of anything else fails, and is
-# named on stderr (imports made by numpy, torch and gymnasium themselves are theirs and go through)
-GUARD = """import importlib.abc, os, sys
+# named on stderr (imports made by numpy, torch and gymnasium themselves are theirs and go through); the file's
+# importlib.util.find_spec of such a package finds none, as where it is not installed
+GUARD = """import importlib.abc, importlib.util, os, sys
 SCRIPT, ALLOWED = {script!r}, {allowed!r}
+def blocked(name, frame):
+    while frame is not None and ("importlib" in frame.f_code.co_filename or frame.f_code.co_filename[0] == "<"):
+        frame = frame.f_back
+    mine = frame is not None and os.path.abspath(frame.f_code.co_filename) == SCRIPT
+    if mine and name.split(".")[0] not in ALLOWED:
+        print("kit-guard: blocked " + name, file=sys.stderr)
+        return True
+    return False
 class Guard(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        frame = sys._getframe(1)
-        while frame is not None and ("importlib" in frame.f_code.co_filename or frame.f_code.co_filename[0] == "<"):
-            frame = frame.f_back
-        mine = frame is not None and os.path.abspath(frame.f_code.co_filename) == SCRIPT
-        if mine and name.split(".")[0] not in ALLOWED:
-            print("kit-guard: blocked " + name, file=sys.stderr)
+        if blocked(name, sys._getframe(1)):
             raise ModuleNotFoundError("the kit's file may not import " + name)
+real_find_spec = importlib.util.find_spec
+def find_spec(name, package=None):
+    return None if blocked(name, sys._getframe(1)) else real_find_spec(name, package)
+importlib.util.find_spec = find_spec
 sys.meta_path.insert(0, Guard())
 """
 
@@ -656,6 +681,27 @@ def test_a_copy_of_the_file_runs_alone_in_an_empty_folder(algo, tmp_path):
     assert int(read_metrics(run_dir / "metrics.csv")[-1]["step"]) == 300
 
 
+def made(folder):
+    """Every file and folder below `folder`, as relative paths."""
+    return {str(p.relative_to(folder)) for p in folder.rglob("*")}
+
+
+def test_a_run_writes_nothing_outside_its_run_folder(algo, tmp_path):
+    """python <file>.py --env HalfCheetah-v4 in an empty working folder, TMPDIR an empty folder too: once it is done
+    the working folder holds its run folder, runs/r, and that its config.json, metrics.csv, model.pt and .lock, and
+    nothing else is made there or in TMPDIR (MuJoCo writes the deprecation warning of HalfCheetah's model to
+    MUJOCO_LOG.TXT in the working folder unless told otherwise, and torch's compiler stack, which Adam's first step
+    imports, makes a torchinductor_<user> folder in the temporary folder)."""
+    work, temp = tmp_path / "work", tmp_path / "temp"
+    work.mkdir(), temp.mkdir()
+    proc = run_child([sys.executable, algo.__file__, "--env", "HalfCheetah-v4", "--total-timesteps", "30",
+                      "--learning-starts", "10", "--batch-size", "8", "--hidden-size", "8", "--eval-episodes", "1",
+                      "--threads", "1", "--run-name", "r"], 300, cwd=work, env={**os.environ, "TMPDIR": str(temp)})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert {"working folder": made(work), "TMPDIR": made(temp)} == {
+        "working folder": {"runs", "runs/r", *(f"runs/r/{name}" for name in RUN_FILES)}, "TMPDIR": set()}
+
+
 def test_the_files_differ_only_in_their_algorithm_by_the_readmes_count():
     """The three files share their Plumbing letter for letter (all from its header on), and `diff ddpg.py td3.py`
     and `diff td3.py ddpgpp.py` change as many lines as the README says."""
@@ -688,75 +734,59 @@ def test_the_same_seed_gives_identical_metrics(case, request, tmp_path):
     assert bool(runs[0][-1]["propensity_accuracy"]) == ("--propensity" in extra)
 
 
-def test_capture_video_writes_a_gif_of_the_first_evaluation_episode(td3, tmp_path, capsys):
-    """--eval-only --capture-video on InvertedPendulum-v4 (short episodes, 1 a step): a looping GIF in the
-    checkpoint's folder named after the checkpoint (two policies in one folder keep a GIF each), half the render's
-    size, at most 64 colours a frame, every round(fps / 20)-th frame (the reset's included) of the episode seeded
-    seed + 100, its return the logged one; where no renderer works the run says so in one line."""
-    env = gym.make("InvertedPendulum-v4", render_mode="rgb_array")
-    fps, skip, size = env.metadata["render_fps"], max(1, round(env.metadata["render_fps"] / 20)), env.unwrapped.height
-    flags = ["--env", "InvertedPendulum-v4", *FAST[2:], "--eval-episodes", "1"]
-    run_main(td3, tmp_path, *flags, "--total-timesteps", "300", "--learning-starts", "100", "--seed", "3", name="r")
-    logged = float(read_metrics(tmp_path / "r" / "metrics.csv")[-1]["eval_return"])
-    capsys.readouterr()
-    shutil.copy(tmp_path / "r" / "model.pt", tmp_path / "r" / "policy-a.pt")
-    td3.main([*flags, "--eval-only", "--capture-video", "--checkpoint", str(tmp_path / "r" / "policy-a.pt")])
-    out = capsys.readouterr().out
-    if "no video:" in out:
-        pytest.skip(out.strip().splitlines()[-1])
-    import imageio.v3 as iio
-    gif = tmp_path / "r" / "videos" / "policy-a-seed3.gif"
-    frames, meta = iio.imread(gif), iio.immeta(gif)
-    assert f"GIF of an episode of return {logged:.2f} written to {gif}" in out
-    assert frames.shape[:3] == (-(-(int(logged) + 1) // skip), size // 2, size // 2)
-    assert meta["loop"] == 0 and meta["duration"] == pytest.approx(1000 * skip / fps, abs=10)
-    assert max(len(np.unique(frame.reshape(-1, 3), axis=0)) for frame in frames) <= 64
+# The columns of metrics.csv that hold update's statistics, as documented
+STAT_COLUMNS = ["critic_loss", "actor_loss", "q_mean", "propensity_accuracy", "beta_mean", "beta_tilde_mean", "ess"]
 
 
-def test_a_gif_over_its_byte_budget_keeps_every_other_frame(td3, tmp_path, capsys):
-    """Where an episode's GIF would pass max_bytes, record_video keeps every 2nd (then 4th, ...) of its frames, each
-    shown twice as long, until it fits (HalfCheetah's 1001 frames at 20 a second made 3.2 MB): Reacher-v4's
-    50-step episode, its GIF written again under a budget of one byte less than its size."""
-    args = td3.parse_args(["--env", "Reacher-v4"])
-    env = td3.make_env("Reacher-v4")
-    low, high = env.action_space.low, env.action_space.high
-    actor = td3.make_agent(args, env.observation_space.shape[0], low.size, low, high, [torch.Generator()]).actor
-    gifs = []
-    for name, budget in (("whole", 10**9), ("halved", None)):
-        (tmp_path / name).mkdir()
-        budget = budget or gifs[0].stat().st_size - 1
-        td3.record_video(actor, "Reacher-v4", [3], [tmp_path / name], max_bytes=budget)
-        if "no video:" in capsys.readouterr().out:
-            pytest.skip("no renderer here")
-        gifs.append(tmp_path / name / "videos" / "eval-seed3.gif")
-    import imageio.v3 as iio
-    whole, halved = (len(iio.imread(gif)) for gif in gifs)
-    assert halved == (whole + 1) // 2 and whole > 2
-    assert iio.immeta(gifs[1])["duration"] == pytest.approx(2 * iio.immeta(gifs[0])["duration"], abs=10)
-    assert gifs[1].stat().st_size < gifs[0].stat().st_size
+def recorded_update(monkeypatch, module, extra):
+    """module.update, each call's statistics (numpy, a value per seed) recorded into the list returned, and those of
+    extra added to them: {name: f(call's index) -> each seed's value}."""
+    real, calls = module.update, []
+
+    def update(*args):
+        stats = {**real(*args), **{key: torch.tensor(f(len(calls))) for key, f in extra.items()}}
+        calls.append({key: value.detach().cpu().numpy().copy() for key, value in stats.items()})
+        return stats
+    monkeypatch.setattr(module, "update", update)
+    return calls
 
 
-def test_a_mujoco_video_follows_the_body(td3):
-    """Where the MuJoCo model has a tracking camera ("track"), a rendering env (--capture-video) films from it:
-    Hopper-v4 moved 5 m along x is still in view, where gymnasium's default camera shows bare floor."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    env = td3.make_env("Hopper-v4", render_mode="rgb_array").unwrapped
-    env.reset(seed=0)
+@pytest.mark.parametrize("case", list(DETERMINISM))
+def test_each_statistic_update_returns_is_the_mean_of_its_values_in_its_own_column(case, request, tmp_path,
+                                                                                   monkeypatch):
+    """Every statistic update returns (the file's own, and ess added where the file returns none, different for each
+    seed and call), in each seed's metrics.csv under its own column: the mean of that seed's values in the row's
+    steps (an update a step after the burn-in of 10; actor_loss only where the actor was updated), empty in the rows
+    before the first update; the columns of statistics update did not return are empty."""
+    name, extra = DETERMINISM[case]
+    module = request.getfixturevalue(name)
+    added = {} if extra else {"ess": lambda i: [i + 0.25, 100.0 * i]}
+    calls = recorded_update(monkeypatch, module, added)
+    result = module.main(tiny_env_run(tmp_path, 30, *extra, "--num-seeds", "2", "--log-every", "5", "--threads", "1",
+                                      "--run-name", "run"))
+    returned = {key for call in calls for key in call}
+    assert len(calls) == 20 and returned <= set(STAT_COLUMNS) and set(added) <= returned
+    for k, folder in enumerate(map(Path, result["run_dirs"])):
+        previous = 0
+        for row in read_metrics(folder / "metrics.csv"):
+            step = int(row["step"])
+            mine = calls[max(0, previous - 10):max(0, step - 10)]  # (call i at step 11 + i)
+            for key in STAT_COLUMNS:
+                values = [call[key][k] for call in mine if key in call]
+                want = pytest.approx(float(np.mean(values)), rel=1e-5, abs=1e-9) if values else ""
+                assert (float(row[key]) if row[key] else "") == want, (folder.name, step, key)
+            previous = step
+        assert previous == 30
 
-    def body_pixels():  # the hopper's brown: red well above green and blue (the floor is grey, the sky blue-grey)
-        frame = env.render().astype(int)
-        return int(((frame[..., 0] > frame[..., 1] + 40) & (frame[..., 0] > frame[..., 2] + 60)).sum())
 
-    try:
-        at_start = body_pixels()
-    except Exception as error:  # no EGL/OSMesa renderer on this machine
-        pytest.skip(f"no renderer: {type(error).__name__}: {error}")
-    qpos = env.data.qpos.copy()
-    qpos[0] += 5
-    env.set_state(qpos, env.data.qvel.copy())
-    assert at_start > 1000 and body_pixels() > at_start / 2
-    env.mujoco_renderer.camera_id = -1  # gymnasium's default camera
-    assert body_pixels() < at_start / 20
+def test_a_statistic_without_a_column_stops_the_run_in_one_line_naming_it(algo, tmp_path, monkeypatch):
+    """update returning a statistic that COLUMNS has no column for: the run stops at its first row, in one line
+    naming the statistic (before any row of it is written)."""
+    real = algo.update
+    monkeypatch.setattr(algo, "update", lambda *args: {**real(*args), "grad_norm": torch.ones(1)})
+    message = error_of(algo, tiny_env_run(tmp_path, 30, "--log-every", "15", "--run-name", "run"))
+    assert_one_line_error(algo, message, "update returns grad_norm", "COLUMNS", paths=[tmp_path])
+    assert [row["step"] for row in read_metrics(tmp_path / "run" / "metrics.csv")] == []
 
 
 REACH = '''"""A minimal gymnasium.Env, registered on import: its constructor takes no render_mode."""
@@ -792,6 +822,28 @@ def test_a_minimal_env_of_ones_own_trains_through_main(algo, tmp_path, monkeypat
     monkeypatch.syspath_prepend(str(tmp_path))
     result = algo.main([*REACH_RUN, "--output-dir", str(tmp_path / "runs")])
     assert result["step"] == 200 and math.isfinite(result["eval_return"])
+
+
+def test_default_run_folder_names_have_no_colon_for_an_env_of_a_module(algo, tmp_path, monkeypatch):
+    """Without --run-name each seed's folder is <env>__<algo>__<seed>__<start>, the env id's characters outside
+    [A-Za-z0-9_.-] each made a -: no colon from module:Env-v0 (a colon is no folder name's on Windows, and splits a
+    PATH-like list); the run of reach_env:Reach-v0 through main writes into such a folder."""
+    args = algo.parse_args(["--env", "my.pkg:Sub/Env v0-v1", "--num-seeds", "2"])
+    assert [folder.name for folder in algo.run_dirs(args, [1, 2])] == [
+        f"my.pkg-Sub-Env-v0-v1__{algo.ALGO}__{seed}__{algo.START}" for seed in (1, 2)]
+    (tmp_path / "reach_env.py").write_text(REACH)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    argv = [*REACH_RUN[:REACH_RUN.index("--run-name")], "--total-timesteps", "60", "--learning-starts", "20",
+            "--eval-every", "60", "--log-every", "60", "--output-dir", str(tmp_path / "runs")]
+    result = algo.main(argv)
+    assert Path(result["run_dir"]) == tmp_path / "runs" / f"reach_env-Reach-v0__{algo.ALGO}__1__{algo.START}"
+    assert {p.name for p in Path(result["run_dir"]).iterdir()} == RUN_FILES
+
+
+def test_help_of_env_names_the_module_env_form(algo, capsys, monkeypatch):
+    """--help's --env entry tells of module:Env-v0, an env that importing the module registers."""
+    [entry] = [entry for entry in help_entries(algo, capsys, monkeypatch) if entry.startswith("--env ENV, ")]
+    assert "module:Env-v0" in entry and "register" in entry, entry
 
 
 def test_a_minimal_env_copied_in_beside_the_file_trains_from_the_command_line(tmp_path):

@@ -1,6 +1,9 @@
 """Runs survive interruption, resume exactly, and refuse bad input cleanly (on Pendulum-v1)."""
+import contextlib
 import csv
+import dataclasses
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -8,12 +11,14 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from algo_helpers import Child, error_of, read_metrics, run_child, seconds, wait_until
-from conftest import KIT_DIR
+from algo_helpers import (TINY_LIMIT, Child, TinyStepEnv, error_of, load_ckpt, read_metrics, register_tiny_env,
+                          run_child, seconds, wait_until)
+from conftest import KIT_DIR, load
 
 # A small, fast configuration: 200-step episodes, so steps 600, 1000, ... are episode boundaries
 FAST = ["--env", "Pendulum-v1", "--hidden-size", "32", "--batch-size", "32", "--learning-starts", "300",
@@ -57,9 +62,9 @@ def same_state(a, b):
 
 
 def resume_and_save(module, *argv):
-    """What --resume loads (argv: the run's flags and --resume), saved again at once by the same plumbing main uses,
-    with no step between: Run, restore and save."""
-    args = module.parse_args([str(a) for a in FAST + list(argv)])
+    """What --resume loads (argv: --resume PATH and any flags), saved again at once by the same plumbing main uses,
+    with no step between: restore, then save inside run_folders."""
+    args = module.parse_args([str(a) for a in argv])
     seeds = list(range(args.seed, args.seed + args.num_seeds))
     envs = [module.make_env(args.env) for seed in seeds]
     for env, seed in zip(envs, seeds):
@@ -67,14 +72,11 @@ def resume_and_save(module, *argv):
     obs_dim, act_dim, space = envs[0].observation_space.shape[0], envs[0].action_space.shape[0], envs[0].action_space
     rngs = [torch.Generator().manual_seed(seed) for seed in seeds]
     agent = module.make_agent(args, obs_dim, act_dim, space.low, space.high, rngs)
-    run = module.Run(args, seeds, torch.device("cpu"), agent, obs_dim, act_dim)  # (holds the run's folders)
-    try:
-        ended = [ckpt["episode_boundary"] for ckpt in run.loaded]
-        buffer = module.ReplayBuffer(len(seeds), run.capacity, obs_dim, act_dim, "cpu")
-        step, updates = run.restore(agent, buffer, rngs, envs)
-        run.save(step, updates, agent, buffer, rngs, envs, ended, np.ones(len(seeds), dtype=bool))
-    finally:  # (else a failure here would leave them held for the next test)
-        module.release()
+    buffer = module.ReplayBuffer(len(seeds), min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, "cpu")
+    step, updates = module.restore(args, seeds, agent, buffer, rngs, envs)
+    ended = [load_ckpt(args.resume.replace("{seed}", str(seed)))["episode_boundary"] for seed in seeds]
+    with module.run_folders(args, seeds, torch.device("cpu"), step) as folders:  # (held until the block ends)
+        module.save(folders, step, updates, agent, buffer, rngs, envs, ended)
     return buffer
 
 
@@ -83,45 +85,72 @@ def folder_bytes(folder):
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def buffer_rows(folder):
-    """The replay buffer files of a run folder: {name: rows}."""
-    return {p.name: len(np.load(p)) for p in sorted(folder.glob("buffer-*.npy"))}
+# What a run folder holds: nothing but these (a kill may leave a model.pt.tmp beside them, which the next save replaces)
+RUN_FILES = {"config.json", "metrics.csv", "model.pt", ".lock"}
+# The flags a resume may change (the issue's decision; the files name them CHANGEABLE)
+CHANGEABLE = {"total_timesteps", "stop_after_step", "checkpoint_every", "log_every", "save_model", "tensorboard",
+              "track", "wandb_project", "device", "threads", "torch_deterministic", "seed", "num_seeds", "resume"}
+# What the checkpoints of two runs must share to be the same run: all but the flags and the CPU's kind
+STATE = ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt", "rng", "buffer", "step",
+         "updates", "episode_boundary")
+
+
+def assert_run_files(folder):
+    """The run folder holds RUN_FILES and nothing else."""
+    assert {p.name for p in Path(folder).iterdir()} == RUN_FILES, folder
+
+
+def assert_same_runs(folders, others):
+    """Each pair of run folders holds the same metrics.csv (but its wall-clock columns) and a model.pt of the same
+    state (STATE), and nothing but RUN_FILES."""
+    assert len(folders) == len(others)
+    for folder, other in zip(map(Path, folders), map(Path, others)):
+        assert rows(folder / "metrics.csv") == rows(other / "metrics.csv"), (folder, other)
+        ckpt, want = load_ckpt(folder / "model.pt"), load_ckpt(other / "model.pt")
+        for key in STATE:
+            assert same_state(ckpt[key], want[key]), (folder, key)
+        assert_run_files(folder)
+
+
+def resume_paths(text):
+    """The checkpoints that text tells to continue with --resume PATH."""
+    return re.findall(r"--resume (\S+)", text)
 
 
 def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path, capsys):
-    """Stopped at an episode boundary and resumed with no extra flag: the same metrics.csv and final
-    networks as an uninterrupted run (and no word of a mid-episode resume). The buffer went to disk with each
-    checkpoint (rolling ones at 400 and 800, the stop at 1000), each file replacing the last."""
+    """Stopped at an episode boundary by --stop-after-step and resumed by --resume PATH alone (the run's flags from
+    its checkpoint, but the stop, which is not carried over): the same metrics.csv and final checkpoint (networks,
+    Adam's state, random streams, buffer) as an uninterrupted run, and no word of a mid-episode resume. model.pt holds
+    the run's flags and its buffer's filled rows (the rolling checkpoints at 400 and 800 and the stop's at 1000 each
+    replacing the last), and the run folder nothing but its files."""
     run(algo, tmp_path, "whole", "--total-timesteps", 1400)
     run(algo, tmp_path, "split", "--total-timesteps", 1400, "--stop-after-step", 1000, "--checkpoint-every", 400)
-    first = torch.load(tmp_path / "split" / "model.pt", weights_only=False)
+    first, obs_dim, act_dim = load_ckpt(tmp_path / "split" / "model.pt"), 3, 1  # (Pendulum's)
     assert first["step"] == 1000 and first["episode_boundary"] and first["buffer"]["added"] == 1000
-    assert buffer_rows(tmp_path / "split") == {"buffer-1000.npy": 1000}  # (a ring of --total-timesteps rows)
-    assert first["buffer"] == {"file": "buffer-1000.npy", "added": 1000, "capacity": 1400}
+    assert first["buffer"]["rows"].shape == (1000, 2 * obs_dim + act_dim + 2)  # a ring of --total-timesteps rows
+    assert first["args"]["stop_after_step"] == 1000 and first["args"]["checkpoint_every"] == 400
+    assert_run_files(tmp_path / "split")
     assert len(rows(tmp_path / "split" / "metrics.csv")) == 5  # rows at 200, 400, ..., 1000
     capsys.readouterr()
-    train(algo, "--total-timesteps", 1400, "--resume", str(tmp_path / "split" / "model.pt"), "--checkpoint-every", 400)
+    algo.main(["--resume", str(tmp_path / "split" / "model.pt")])
     assert "mid-episode" not in capsys.readouterr().out
-    assert rows(tmp_path / "split" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
-    whole = torch.load(tmp_path / "whole" / "model.pt", weights_only=False)
-    split = torch.load(tmp_path / "split" / "model.pt", weights_only=False)
-    for key in ("actor", "critic", "actor_target", "critic_target", "step", "updates"):
-        assert same_state(whole[key], split[key]), key
+    assert_same_runs([tmp_path / "split"], [tmp_path / "whole"])
 
 
 def test_resume_restores_exactly_what_was_saved(ddpgpp, tmp_path):
-    """Resuming and saving at once writes back the same networks, optimizers, step, RNGs and buffer."""
+    """Resuming (--resume PATH alone) and saving at once writes back the same networks, optimizers, step, RNGs and
+    buffer rows, and the run's flags but the stop."""
     run(ddpgpp, tmp_path, "r", "--total-timesteps", 1400, "--stop-after-step", 700, "--propensity")
     path = tmp_path / "r" / "model.pt"
-    saved, files = torch.load(path, weights_only=False), buffer_rows(tmp_path / "r")
-    buffer = resume_and_save(ddpgpp, "--total-timesteps", 1400, "--resume", path, "--propensity")
-    again = torch.load(path, weights_only=False)
+    saved = load_ckpt(path)
+    buffer = resume_and_save(ddpgpp, "--resume", path)
+    again = load_ckpt(path)
     assert saved["step"] == again["step"] == 700 and saved["updates"] == again["updates"] == 400
-    for key in ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt", "rng", "buffer"):
+    for key in STATE:
         assert same_state(saved[key], again[key]), key
-    assert buffer_rows(tmp_path / "r") == files == {"buffer-700.npy": 700}
-    assert buffer.added == buffer.size == 700
-    assert torch.equal(buffer.data[0, :700], torch.from_numpy(np.load(tmp_path / "r" / "buffer-700.npy")))
+    assert again["args"] == {**saved["args"], "stop_after_step": 0, "resume": str(path)}
+    assert buffer.added == buffer.size == 700 and torch.equal(buffer.data[0, :700], saved["buffer"]["rows"])
+    assert_run_files(tmp_path / "r")
 
 
 def test_resume_drops_rows_past_the_checkpoint_and_a_partial_line(td3, tmp_path):
@@ -136,30 +165,21 @@ def test_resume_drops_rows_past_the_checkpoint_and_a_partial_line(td3, tmp_path)
 
 
 def test_resume_with_more_steps_extends_a_finished_run(ddpg, tmp_path):
+    """--resume PATH --total-timesteps 1000 (a flag a resume may change) of a finished 600-step run: it goes on to
+    step 1000 as the same run unbroken to 1000 would (the same rows and checkpoint, but the evaluation at 600, the
+    first run's end, which draws nothing of training's random streams)."""
+    run(ddpg, tmp_path, "whole", "--total-timesteps", 1000)
     run(ddpg, tmp_path, "r", "--total-timesteps", 600)
-    result = train(ddpg, "--total-timesteps", 1000, "--resume", str(tmp_path / "r" / "model.pt"))
+    result = ddpg.main(["--resume", str(tmp_path / "r" / "model.pt"), "--total-timesteps", "1000"])
     assert result["step"] == 1000
-    assert [int(r["step"]) for r in rows(tmp_path / "r" / "metrics.csv")] == [200, 400, 600, 800, 1000]
-
-
-def test_resume_without_a_buffer_refills_it_before_the_next_update(ddpg, tmp_path, capsys, monkeypatch):
-    """A checkpoint made with --no-save-buffer: the resumed run says so in one line, then acts with the
-    resumed policy and its exploration noise for --learning-starts steps before the next update."""
-    run(ddpg, tmp_path, "r", "--total-timesteps", 1400, "--stop-after-step", 600, "--no-save-buffer")
-    assert torch.load(tmp_path / "r" / "model.pt", weights_only=False)["buffer"] is None
-    assert not (tmp_path / "r" / "buffer").exists()
-    sizes, uniform = [], []
-    sample = ddpg.ReplayBuffer.sample
-    monkeypatch.setattr(ddpg.ReplayBuffer, "sample", lambda self, *a: (sizes.append(self.size), sample(self, *a))[1])
-    real_act = ddpg.act
-    noise_of = lambda *a, **k: k.get("noise", a[2] if len(a) > 2 else 0)
-    monkeypatch.setattr(ddpg, "act", lambda *a, **k: (uniform.append(noise_of(*a, **k)), real_act(*a, **k))[1])
-    capsys.readouterr()
-    train(ddpg, "--total-timesteps", 1400, "--resume", str(tmp_path / "r" / "model.pt"))
-    out = capsys.readouterr().out
-    assert "refilling it with 300 steps of the resumed policy" in out
-    assert len(sizes) == 1400 - 600 - 300 and min(sizes) == 301  # the first update after 300 refill steps
-    assert len([n for n in uniform if n > 0]) == 800  # every step after the resume acted with the policy and its noise
+    extended, whole = rows(tmp_path / "r" / "metrics.csv"), rows(tmp_path / "whole" / "metrics.csv")
+    assert [int(r["step"]) for r in extended] == [200, 400, 600, 800, 1000]
+    assert extended[2]["eval_return"] and not whole[2]["eval_return"]
+    evaluation = ("eval_return", "eval_std", "eval_success")
+    extended[2], whole[2] = ({k: v for k, v in row.items() if k not in evaluation} for row in (extended[2], whole[2]))
+    assert extended == whole
+    ckpt, want = load_ckpt(tmp_path / "r" / "model.pt"), load_ckpt(tmp_path / "whole" / "model.pt")
+    assert all(same_state(ckpt[key], want[key]) for key in STATE) and ckpt["args"]["total_timesteps"] == 1000
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
@@ -178,24 +198,74 @@ def test_a_signal_leaves_a_checkpoint_and_a_valid_csv(ddpgpp, tmp_path, sig):
     lines = assert_valid_csv(metrics, ddpgpp.COLUMNS)
     ckpt = torch.load(tmp_path / "r" / "model.pt", weights_only=False)
     assert ckpt["step"] >= int(lines[-1].split(",")[0]) > 300
+    assert_run_files(tmp_path / "r")
+
+
+def sigterm_at_the_first_evaluation(monkeypatch, module, times=1):
+    """module.evaluate sends this process SIGTERM `times` times after its first evaluation (step 400 in FAST, an
+    episode's end), as a scheduler would; the later ones evaluate as usual."""
+    real_evaluate, calls = module.evaluate, []
+
+    def evaluate(*args):
+        result = real_evaluate(*args)
+        calls.append(1)
+        for _ in range(times * (len(calls) == 1)):
+            os.kill(os.getpid(), signal.SIGTERM)
+        return result
+    monkeypatch.setattr(module, "evaluate", evaluate)
 
 
 def test_a_repeated_sigterm_still_stops_cleanly(td3, tmp_path, monkeypatch):
     """SIGTERM twice (a scheduler's signal to the process and to its group): the same clean stop, with its
     final rows and checkpoint."""
-    real_evaluate = td3.evaluate
-
-    def evaluate_then_two_sigterms(*args):
-        result = real_evaluate(*args)
-        os.kill(os.getpid(), signal.SIGTERM)
-        os.kill(os.getpid(), signal.SIGTERM)
-        return result
-
-    monkeypatch.setattr(td3, "evaluate", evaluate_then_two_sigterms)
+    sigterm_at_the_first_evaluation(monkeypatch, td3, times=2)
     with pytest.raises(SystemExit) as exit:
         run(td3, tmp_path, "r", "--total-timesteps", 2000)
     assert "stopped by SIGTERM at step 400" in exit.value.code
     assert torch.load(tmp_path / "r" / "model.pt", weights_only=False)["step"] == 400
+
+
+# The resume the files print, as printed: a run stopped at step 400 (an episode's end) by SIGTERM or by
+# --stop-after-step, then the one --resume PATH its output names, alone, against the same run unbroken; a run alone,
+# a group of 3 in one process named by default (the name holds {seed}) and one whose --run-name has no {seed} (its
+# folders get __s<seed>)
+LAYOUTS = {"alone": ["--run-name", "r"], "group": ["--num-seeds", 3],
+           "group-named": ["--num-seeds", 3, "--run-name", "r"]}
+STOPS = {"sigterm": [], "stop-after-step": ["--stop-after-step", 400]}
+
+
+@pytest.fixture(scope="module")
+def unbroken(tmp_path_factory, td3):
+    """unbroken(layout): the run folders of an uninterrupted 600-step td3 run of that layout, made once."""
+    cache = {}
+
+    def get(layout):
+        if layout not in cache:
+            out = tmp_path_factory.mktemp(f"unbroken-{layout}")
+            cache[layout] = train(td3, "--total-timesteps", 600, "--output-dir", out, *LAYOUTS[layout])
+        return cache[layout]["run_dirs"]
+    return get
+
+
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+@pytest.mark.parametrize("stop", list(STOPS))
+def test_the_printed_resume_alone_continues_the_run_as_unbroken(td3, unbroken, tmp_path, capsys, monkeypatch,
+                                                                 stop, layout):
+    """After a stop at step 400 (a SIGTERM, or --stop-after-step), the output names one --resume PATH (a group's with
+    {seed}), and `--resume PATH` alone continues the run to the same rows and checkpoints as the run unbroken (each
+    seed's its own): the stop is not carried over."""
+    if stop == "sigterm":
+        sigterm_at_the_first_evaluation(monkeypatch, td3)
+    with pytest.raises(SystemExit) if stop == "sigterm" else contextlib.nullcontext() as exit:
+        train(td3, "--total-timesteps", 600, "--output-dir", tmp_path, *LAYOUTS[layout], *STOPS[stop])
+    output = capsys.readouterr()
+    printed = resume_paths(" ".join([output.out, output.err, exit.value.code if exit else ""]))
+    assert len(set(printed)) == 1, f"the stop's output names {printed or 'no'} --resume path: {output.out[-500:]}"
+    assert ("{seed}" in printed[0]) == (layout != "alone"), printed
+    monkeypatch.undo()
+    resumed = td3.main(["--resume", printed[0]])
+    assert resumed["step"] == 600 and len(resumed["run_dirs"]) == len(unbroken(layout))
+    assert_same_runs(resumed["run_dirs"], unbroken(layout))
 
 
 def test_a_second_ctrl_c_exits_at_once(ddpgpp, tmp_path, monkeypatch):
@@ -217,94 +287,175 @@ def test_a_second_ctrl_c_exits_at_once(ddpgpp, tmp_path, monkeypatch):
     assert signal.getsignal(signal.SIGINT) == handler_before  # the run restored the caller's handler
 
 
-@pytest.mark.parametrize("where", ["buffer-half-written", "buffer-written", "model-half-written", "model-written",
-                                   "after-the-rename"])
+@pytest.mark.parametrize("where", ["model-half-written", "model-written", "after-the-rename"])
 def test_a_kill_during_a_checkpoint_leaves_a_checkpoint_that_resumes_exactly(td3, tmp_path, monkeypatch, where):
-    """Killed at each point of the rolling checkpoint at step 800 (a half-written buffer-800.npy, that file written
-    but no model.pt naming it, a half-written model.pt.new, that file written but not renamed, renamed but the old
-    buffer file not yet removed): the checkpoint on disk loads, and resuming from it gives the uninterrupted run's
-    metrics. The kill is made where a file is renamed into place (os.replace), the file written so far cut to half
-    of it for a half-written one: what a kill leaves on disk, whatever writes the file."""
+    """Killed at each point of the rolling checkpoint at step 800 (a half-written model.pt.tmp, that file written but
+    not renamed, renamed into model.pt): model.pt loads, of step 400 or (renamed) 800, and --resume of it alone gives
+    the uninterrupted run's metrics and checkpoint, leaving no model.pt.tmp. The kill is made where model.pt.tmp is
+    renamed into place (os.replace), the file written so far cut to half of it for a half-written one: what a kill
+    leaves on disk, whatever writes the file."""
     run(td3, tmp_path, "whole", "--total-timesteps", 1200, "--checkpoint-every", 400)
     real_replace, models = os.replace, []
 
     def replace(src, dst):
-        name = os.path.basename(dst)
-        at = {"buffer-half-written": name == "buffer-800.npy",  # (models: the renames into model.pt before)
-              "model-half-written": name == "model.pt.new" and len(models) == 1,
-              "model-written": name == "model.pt" and len(models) == 1}.get(where)
-        if at:
-            if where.endswith("half-written"):
+        renamed = os.path.basename(dst) == "model.pt"
+        if renamed and len(models) == 1 and where != "after-the-rename":  # (models: the renames into model.pt before)
+            if where == "model-half-written":
                 os.truncate(src, os.path.getsize(src) // 2)
             raise KeyboardInterrupt
         real_replace(src, dst)
-        if name == "model.pt":
-            models.append(dst)
-        if (where == "after-the-rename" and name == "model.pt" and len(models) == 2
-                or where == "buffer-written" and name == "buffer-800.npy"):
+        models.extend([dst] * renamed)
+        if renamed and len(models) == 2 and where == "after-the-rename":
             raise KeyboardInterrupt
 
     monkeypatch.setattr(os, "replace", replace)
     with pytest.raises(KeyboardInterrupt):
         run(td3, tmp_path, "r", "--total-timesteps", 1200, "--checkpoint-every", 400)
     monkeypatch.undo()
-    ckpt = torch.load(tmp_path / "r" / "model.pt", weights_only=False)
-    assert ckpt["step"] == (800 if where == "after-the-rename" else 400)
-    train(td3, "--total-timesteps", 1200, "--resume", str(tmp_path / "r" / "model.pt"), "--checkpoint-every", 400)
-    assert rows(tmp_path / "r" / "metrics.csv") == rows(tmp_path / "whole" / "metrics.csv")
-    named = torch.load(tmp_path / "r" / "model.pt", weights_only=False)["buffer"]["file"]
-    assert set(buffer_rows(tmp_path / "r")) == {named} == {"buffer-1200.npy"}
+    assert load_ckpt(tmp_path / "r" / "model.pt")["step"] == (800 if where == "after-the-rename" else 400)
+    assert (tmp_path / "r" / "model.pt.tmp").exists() == (where != "after-the-rename")
+    td3.main(["--resume", str(tmp_path / "r" / "model.pt")])
+    assert_same_runs([tmp_path / "r"], [tmp_path / "whole"])
+
+
+def test_a_kill_while_a_group_writes_its_checkpoints_leaves_every_seed_at_the_last_step(td3, tmp_path, monkeypatch):
+    """A group of 2 killed as its rolling checkpoint at step 800 writes seed 2's model.pt.tmp, seed 1's written: no
+    seed's model.pt has moved on from step 400 (every seed's is written before any is renamed; a seed at 800 beside one
+    at 400 could not resume together), and --resume of the group's {seed} path alone resumes both to the end."""
+    real_save = torch.save
+
+    def save(state, *args, **kwargs):
+        if isinstance(state, dict) and (state.get("step"), state.get("seed")) == (800, 2):
+            raise KeyboardInterrupt
+        return real_save(state, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", save)
+    with pytest.raises(KeyboardInterrupt):
+        run(td3, tmp_path, "r{seed}", "--total-timesteps", 1200, "--checkpoint-every", 400, "--num-seeds", 2)
+    monkeypatch.undo()
+    assert load_ckpt(tmp_path / "r1" / "model.pt.tmp")["step"] == 800  # (written before the kill)
+    assert [load_ckpt(tmp_path / f"r{seed}" / "model.pt")["step"] for seed in (1, 2)] == [400, 400]
+    result = td3.main(["--resume", str(tmp_path / "r{seed}" / "model.pt")])
+    assert result["run_dirs"] == [str(tmp_path / f"r{seed}") for seed in (1, 2)]
+    for folder in map(Path, result["run_dirs"]):
+        assert [int(r["step"]) for r in rows(folder / "metrics.csv")] == list(range(200, 1201, 200)), folder
+        assert load_ckpt(folder / "model.pt")["step"] == 1200
+        assert_run_files(folder)
 
 
 @pytest.fixture
 def nan_target_after_300_updates(monkeypatch):
-    """Make the Bellman target NaN from the 301st update on (step 601 with learning-starts 300)."""
-    def patch(module):
-        real, calls = module.td_target, []
+    """patch(module, seeds): the Bellman target NaN from the 301st update on (step 601 with learning-starts 300) for
+    the seeds at those indices of the group (all by default); the NaN actions that follow made 0, so that the envs
+    keep stepping."""
+    def patch(module, seeds=slice(None)):
+        real, calls, real_act = module.td_target, [], module.act
 
         def td_target(batch, *args):
             calls.append(1)
-            y = real(batch, *args)
-            return y * float("nan") if len(calls) > 300 else y
+            y = real(batch, *args).clone()
+            y[seeds] *= float("nan") if len(calls) > 300 else 1.0
+            return y
 
         monkeypatch.setattr(module, "td_target", td_target)
+        monkeypatch.setattr(module, "act", lambda *a, **k: np.nan_to_num(real_act(*a, **k)))
     return patch
 
 
-def test_non_finite_loss_stops_naming_steps_and_quantity(ddpg, tmp_path, monkeypatch, nan_target_after_300_updates):
-    """A NaN loss ends the run at the next log row with a one-line error; logs and last good checkpoint stay."""
+def test_non_finite_loss_stops_naming_steps_and_quantity(ddpg, tmp_path, nan_target_after_300_updates):
+    """A NaN loss ends the run at the next log row with a one-line error naming the seed, the quantity and steps, the
+    logs and the --resume path of the last good checkpoint, which stays as it was."""
     nan_target_after_300_updates(ddpg)
-    real_act = ddpg.act
-    monkeypatch.setattr(ddpg, "act", lambda *a, **k: np.nan_to_num(real_act(*a, **k)))  # keep acting
     with pytest.raises(SystemExit) as error:
         run(ddpg, tmp_path, "r", "--total-timesteps", 2000, "--checkpoint-every", 400)
     message = str(error.value.code)
-    assert "non-finite critic_loss in steps 601-800" in message and "\n" not in message
+    assert "seed 1: non-finite critic_loss in steps 601-800" in message and "\n" not in message
+    assert f"logs in {tmp_path / 'r'}" in message and resume_paths(message) == [str(tmp_path / "r" / "model.pt")]
     assert [int(r["step"]) for r in rows(tmp_path / "r" / "metrics.csv")] == [200, 400, 600, 800]
     ckpt = torch.load(tmp_path / "r" / "model.pt", weights_only=False)
     assert ckpt["step"] == 400 and all(torch.isfinite(v).all() for v in ckpt["critic"].values())
 
 
-def test_non_finite_actor_output_stops_naming_the_step(td3, tmp_path, nan_target_after_300_updates):
-    nan_target_after_300_updates(td3)
+@pytest.mark.parametrize("run_name", ["r{seed}", "r"])
+def test_a_seed_gone_non_finite_stops_the_whole_group_naming_it(td3, tmp_path, nan_target_after_300_updates,
+                                                                 run_name):
+    """In a group of 2, seed 2's target NaN from step 601: the whole run stops at the next row (each seed's
+    metrics.csv ends at step 800) in one line naming seed 2 and the steps, and the group's --resume path, with {seed},
+    of its last checkpoints (step 400, each seed's); no seed ends alone, and no error.txt or other file is left (the
+    run folders named with {seed}, and by __s<seed> added to a --run-name without it)."""
+    nan_target_after_300_updates(td3, seeds=[1])
     with pytest.raises(SystemExit) as error:
-        run(td3, tmp_path, "r", "--total-timesteps", 2000, "--checkpoint-every", 400)
-    assert "non-finite actor output in steps 601-800" in str(error.value.code)
-    assert [int(r["step"]) for r in rows(tmp_path / "r" / "metrics.csv")] == [200, 400, 600]
-    assert torch.load(tmp_path / "r" / "model.pt", weights_only=False)["step"] == 400
+        run(td3, tmp_path, run_name, "--total-timesteps", 2000, "--checkpoint-every", 400, "--num-seeds", 2)
+    message = str(error.value.code)
+    assert message.startswith("td3.py: error: seed 2: non-finite critic_loss in steps 601-800") and "\n" not in message
+    [path] = resume_paths(message)
+    for seed, folder in ((seed, Path(path.replace("{seed}", str(seed))).parent) for seed in (1, 2)):
+        assert folder.parent == tmp_path and folder.name in (f"r{seed}", f"r__s{seed}"), path
+        assert [int(r["step"]) for r in rows(folder / "metrics.csv")] == [200, 400, 600, 800]
+        assert load_ckpt(folder / "model.pt")["step"] == 400
+        assert_run_files(folder)
 
 
 def test_refuses_to_overwrite_another_run(algo, tmp_path):
+    """A new run into a folder that holds one is refused in one line that suggests --resume of its model.pt."""
     run(algo, tmp_path, "r", "--total-timesteps", 400)
     with pytest.raises(SystemExit) as error:
         run(algo, tmp_path, "r", "--total-timesteps", 400)
-    assert "already holds a run" in str(error.value.code)
+    assert error.value.code == (f"{algo.ALGO}.py: error: {tmp_path / 'r'} already holds a run: pass a new --run-name, "
+                                f"or --resume {tmp_path / 'r' / 'model.pt'}")
+
+
+class StepFailsEnv(TinyStepEnv):
+    """The tiny env, whose 30th step raises (an env's own bug, say)."""
+    steps = 0
+
+    def step(self, action):
+        self.steps += 1
+        if self.steps == 30:
+            raise RuntimeError("the env failed")
+        return super().step(action)
+
+
+def nan_critic_loss(module):
+    """module.update's critic_loss made NaN, from the first update on."""
+    real = module.update
+    return lambda *args: {**real(*args), "critic_loss": real(*args)["critic_loss"] * float("nan")}
+
+
+# How a run fails: its env raising at step 30 (before its first checkpoint, or after one at step 20), a NaN loss
+# from the first update on (before any checkpoint); the flags, and whether it leaves a model.pt
+FAILURES = {"env-raises-before-a-checkpoint": (["--env", "KitStepFails-v0"], False),
+            "env-raises-after-a-checkpoint": (["--env", "KitStepFails-v0", "--checkpoint-every", "20"], True),
+            "non-finite-before-a-checkpoint": (["--env", "KitTinyStep-v0"], False)}
+
+
+@pytest.mark.parametrize("failure", list(FAILURES))
+def test_a_failed_run_suggests_no_resume_path_that_does_not_exist(td3, tmp_path, monkeypatch, failure):
+    """A run that fails (an env that raises in its step, a NaN loss), and then the same command again, which its
+    folder refuses: neither names a --resume path that does not exist, and the refusal suggests --resume of the
+    folder's model.pt where the run left one."""
+    flags, checkpointed = FAILURES[failure]
+    register_tiny_env()
+    gym.register(id="KitStepFails-v0", entry_point=StepFailsEnv, max_episode_steps=TINY_LIMIT)
+    if failure.startswith("non-finite"):
+        monkeypatch.setattr(td3, "update", nan_critic_loss(td3))
+    argv = [*flags, "--total-timesteps", "60", "--learning-starts", "10", "--batch-size", "8", "--hidden-size", "8",
+            "--log-every", "10", "--eval-every", "100", "--eval-episodes", "1", "--threads", "1",
+            "--output-dir", str(tmp_path), "--run-name", "r"]
+    with pytest.raises((RuntimeError, SystemExit)) as failed:
+        td3.main(argv)
+    assert failure.startswith("non-finite") == (failed.type is SystemExit), failed.value
+    refused = error_of(td3, argv)
+    assert refused.startswith(f"td3.py: error: {tmp_path / 'r'} already holds a run: pass a new --run-name")
+    suggested = resume_paths(f"{failed.value.code if failed.type is SystemExit else failed.value} {refused}")
+    assert [path for path in suggested if not Path(path).is_file()] == [], (failed.value, refused)
+    assert (tmp_path / "r" / "model.pt").is_file() == checkpointed == bool(resume_paths(refused)), refused
 
 
 # ---------------------------------------------------------------------------------------------
-# Resume refusals: a checkpoint of another env, network, seed or step, or with its buffer file missing; each a
-# one line error before anything changes. A td3 run stopped at step 700, mid-episode (Pendulum's episodes are
-# 200 steps), its buffer in buffer-700.npy
+# Resume refusals: a flag the resume may not change, a checkpoint of another seed or step, or without the buffer's
+# rows; each a one line error before anything changes. A td3 run stopped at step 700, mid-episode (Pendulum's
+# episodes are 200 steps)
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def stopped(tmp_path_factory):
@@ -323,38 +474,77 @@ def refusal(module, path, *argv):
     """The one-line error of resuming `path` with argv, the path taken out of it; the run's folder unchanged."""
     before = files(path.parent)
     with pytest.raises(SystemExit) as error:
-        train(module, "--resume", path, *argv)
+        module.main(["--resume", str(path), *map(str, argv)])
     message = error.value.code
     assert isinstance(message, str) and "\n" not in message and message.startswith(f"{module.ALGO}.py: error: ")
     assert files(path.parent) == before
     return message.replace(str(path.parent), "<run>")
 
 
-@pytest.mark.parametrize("flags, words", [(["--env", "MountainCarContinuous-v0"],
-                                           "is for env 'Pendulum-v1', this run has 'MountainCarContinuous-v0'"),
-                                          (["--hidden-size", "16"], "is for hidden_size 32, this run has 16"),
-                                          (["--seed", "2"], "is for seed 1, this run has 2")],
-                         ids=["other-env", "other-hidden-size", "other-seed"])
-def test_resume_refuses_a_checkpoint_of_another_env_network_or_seed(td3, stopped, flags, words):
-    assert words in refusal(td3, stopped, "--total-timesteps", 1000, *flags)
+def test_the_flags_a_resume_may_change_are_the_decided_ones(algo):
+    assert algo.CHANGEABLE == CHANGEABLE
+
+
+def other_value(value):
+    """A value of value's type other than value."""
+    return not value if isinstance(value, bool) else value + 1 if isinstance(value, (int, float)) else value + "x"
+
+
+def flag_words(name, value):
+    """The command-line words that give flag `name` the value."""
+    flag = "--" + name.replace("_", "-")
+    return [flag if value else "--no-" + flag[2:]] if isinstance(value, bool) else [flag, str(value)]
+
+
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(load("td3").Args) if f.name not in CHANGEABLE])
+def test_a_flag_beside_resume_that_it_may_not_change_is_refused_naming_the_checkpoints_value(td3, stopped, name):
+    """Each flag outside CHANGEABLE, given beside --resume PATH with another value than its checkpoint's, is refused
+    in one line naming the flag, the value given and the checkpoint's, before anything changes; given its
+    checkpoint's value, it is accepted (the resume goes on to refuse the --total-timesteps below its step)."""
+    saved = load_ckpt(stopped)["args"][name]
+    given = other_value(saved)
+    message = refusal(td3, stopped, *flag_words(name, given))
+    assert message.startswith(f"td3.py: error: --{name.replace('_', '-')} {given!r} is not its checkpoint's "
+                              f"{saved!r}: a resume keeps the run's flags"), message
+    assert "--total-timesteps" in refusal(td3, stopped, *flag_words(name, saved), "--total-timesteps", 600)
+
+
+def test_resume_refuses_a_checkpoint_of_another_seed(td3, stopped):
+    """--seed beside a path without {seed}: the checkpoint must be that seed's."""
+    assert "is for seed 1, this run has 2" in refusal(td3, stopped, "--seed", 2)
 
 
 @pytest.mark.parametrize("flags, words", [(["--total-timesteps", 600],
-                                           "--total-timesteps (600) is below the checkpoint's step (700)"),
-                                          (["--total-timesteps", 1000, "--stop-after-step", 700],
-                                           "--stop-after-step (700) must be after the checkpoint's step (700)")],
+                                           ["--total-timesteps (600) is below the checkpoint's step", "700"]),
+                                          (["--stop-after-step", 700],
+                                           ["--stop-after-step (700) is not after the checkpoint's step (700)"])],
                          ids=["total-below-the-step", "stop-at-the-step"])
 def test_resume_refuses_a_budget_that_ends_at_or_before_the_checkpoints_step(td3, stopped, flags, words):
-    assert words in refusal(td3, stopped, *flags)
+    message = refusal(td3, stopped, *flags)
+    assert all(word in message for word in words), message
 
 
-def test_resume_refuses_a_checkpoint_whose_buffer_file_is_missing(td3, stopped, tmp_path):
-    """The buffer file model.pt names deleted: refused, naming it."""
+# A checkpoint without the buffer's rows: a published policy (tools/publish.py keeps these keys and the CPU's kind),
+# and one of the older files, whose buffer lay in a buffer-STEP.npy beside it
+WITHOUT_ROWS = {"published-policy": lambda ckpt: {key: ckpt[key] for key in ("algo", "env", "hidden_size", "seed",
+                                                                             "obs_dim", "act_dim", "step", "args",
+                                                                             "actor", "cpu")},
+                "older-file": lambda ckpt: {**ckpt, "buffer": {"file": "buffer-700.npy", "added": 700,
+                                                               "capacity": 1000}}}
+
+
+@pytest.mark.parametrize("kind", list(WITHOUT_ROWS))
+def test_resume_refuses_a_checkpoint_without_the_buffers_rows_in_one_line(td3, stopped, tmp_path, kind, capsys):
+    """--resume of a checkpoint that holds no buffer rows is refused in one line, its folder untouched, naming
+    --eval-only, which reads it (and gives the run's evaluation of its step)."""
     shutil.copytree(stopped.parent, tmp_path / "r")
-    name = torch.load(stopped, weights_only=False)["buffer"]["file"]
-    (tmp_path / "r" / name).unlink()
-    message = refusal(td3, tmp_path / "r" / "model.pt", "--total-timesteps", 1000)
-    assert f"names the buffer {name}: missing" in message
+    torch.save(WITHOUT_ROWS[kind](load_ckpt(stopped)), tmp_path / "r" / "model.pt")
+    message = refusal(td3, tmp_path / "r" / "model.pt")
+    assert message == ("td3.py: error: <run>/model.pt holds no replay buffer (a published policy, or a checkpoint of "
+                       "an older file), so it cannot be resumed; --eval-only reads it")
+    capsys.readouterr()
+    td3.main([*map(str, FAST), "--eval-only", "--checkpoint", str(tmp_path / "r" / "model.pt")])
+    assert "(step 700, episodes of seed 1)" in capsys.readouterr().out
 
 
 def test_a_mid_episode_resume_says_so_and_starts_a_new_episode(td3, stopped, tmp_path, capsys):
@@ -378,65 +568,37 @@ def test_resume_refuses_a_checkpoint_of_another_file(ddpg, td3, tmp_path):
     assert "algo 'ddpg'" in str(error.value.code) and "'td3'" in str(error.value.code)
 
 
-def add_row(buffer, i):
-    """Transition i of both seeds (seed k's observation i + 100 k)."""
-    buffer.add(np.array([[i], [i + 100]]), np.zeros((2, 1)), np.array([i, i]), np.zeros(2),
-               np.array([[i + 1], [i + 101]]))
-
-
-@pytest.mark.parametrize("capacity, added", [(5, 7), (10, 4)])
-def test_buffer_files_restore_in_ring_order(algo, capacity, added, tmp_path):
-    """Each seed's rows saved from a ring of 5 (save_rows) restore each transition t in row t % capacity (load_rows):
-    a wrapped ring under its own capacity exactly as it was, one that has not wrapped under a larger one (a run
-    extended by --total-timesteps) as its rows; the next transition replaces the oldest."""
-    buffer, paths = algo.ReplayBuffer(2, 5, 1, 1, "cpu"), [tmp_path / "s0.npy", tmp_path / "s1.npy"]
-    for i in range(added):
-        add_row(buffer, i)
-    for k, path in enumerate(paths):
-        algo.save_rows(path, buffer, k)
-    restored = algo.ReplayBuffer(2, capacity, 1, 1, "cpu")
-    for k, path in enumerate(paths):
-        algo.load_rows(path, restored, k, added)
-    kept = list(range(added))[-5:]  # what the ring held
-    assert restored.added == added and restored.size == len(kept)
-    if capacity == 5:
-        assert torch.equal(restored.data, buffer.data)
-    for k in (0, 1):
-        assert restored.data[k, [t % capacity for t in kept], 0].tolist() == [t + 100 * k for t in kept]
-    add_row(restored, added)
-    assert sorted(restored.data[0, :restored.size, 0].tolist()) == sorted(kept + [added])[-capacity:]
-
-
-def test_resume_under_a_buffer_size_that_would_reorder_the_ring_is_refused(td3, tmp_path):
-    """A run whose ring (600 rows) has wrapped, resumed with --buffer-size 300: refused in one line that names the
-    checkpoint's own --buffer-size, its folder untouched; with that size it resumes to its end."""
+def test_a_wrapped_buffer_resumes_exactly_under_its_own_buffer_size_alone(td3, tmp_path):
+    """A run whose ring (600 rows) has wrapped, stopped at step 1000: model.pt holds its 600 rows as the ring holds
+    them; --resume PATH alone (the checkpoint's --buffer-size) gives the unbroken run's rows and checkpoint, and
+    --buffer-size 300 beside it is refused in one line that names the checkpoint's 600, the folder untouched."""
+    run(td3, tmp_path, "whole", "--total-timesteps", 1400, "--buffer-size", 600)
     run(td3, tmp_path, "r", "--total-timesteps", 1400, "--stop-after-step", 1000, "--buffer-size", 600)
-    path, before = tmp_path / "r" / "model.pt", folder_bytes(tmp_path / "r")
-    message = error_of(td3, [*map(str, FAST), "--total-timesteps", "1400", "--resume", str(path),
-                             "--buffer-size", "300"])
-    assert message == (f"td3.py: error: checkpoint {path} holds a replay buffer of 600 rows that this run's 300 "
-                       "would reorder: resume with its --buffer-size, 600")
-    assert folder_bytes(tmp_path / "r") == before
-    train(td3, "--total-timesteps", 1400, "--resume", path, "--buffer-size", 600)
-    assert int(rows(tmp_path / "r" / "metrics.csv")[-1]["step"]) == 1400
+    path = tmp_path / "r" / "model.pt"
+    assert load_ckpt(path)["buffer"]["rows"].shape[0] == 600 and load_ckpt(path)["buffer"]["added"] == 1000
+    assert refusal(td3, path, "--buffer-size", 300).startswith(
+        "td3.py: error: --buffer-size 300 is not its checkpoint's 600: a resume keeps the run's flags")
+    td3.main(["--resume", str(path)])
+    assert_same_runs([tmp_path / "r"], [tmp_path / "whole"])
 
 
 def test_a_resume_at_its_total_step_says_the_run_is_complete_and_changes_nothing(td3, tmp_path, capsys):
-    """--resume with --total-timesteps equal to the checkpoint's step: one line saying the run is complete, exit
-    status 0, not a byte of its folder changed (before: it printed "eval return nan" and rewrote the folder)."""
+    """--resume PATH alone of a finished run (its --total-timesteps the checkpoint's step): one line saying the run is
+    complete, exit status 0, not a byte of its folder changed (before: it printed "eval return nan" and rewrote the
+    folder)."""
     run(td3, tmp_path, "r", "--total-timesteps", 600)
     path, before = tmp_path / "r" / "model.pt", folder_bytes(tmp_path / "r")
     capsys.readouterr()
     with pytest.raises(SystemExit) as exit:
-        train(td3, "--total-timesteps", 600, "--resume", path)
+        td3.main(["--resume", str(path)])
     assert exit.value.code == 0
-    assert capsys.readouterr().out == (f"{path}: the run is complete at step 600, its --total-timesteps; nothing to "
-                                       "do (a larger --total-timesteps extends it)\n")
+    assert capsys.readouterr().out == (f"{path}: the run is complete at step 600, its --total-timesteps (a larger "
+                                       "one extends it)\n")
     assert folder_bytes(tmp_path / "r") == before
 
 
 def lock_message(module, folder, holder):
-    return f"{module.ALGO}.py: error: {folder} is in use by process {holder}: one process at a time writes a run folder"
+    return f"{module.ALGO}.py: error: {folder} is in use by process {holder}: one writer a run folder"
 
 
 def test_a_run_folder_has_one_writer_at_a_time(td3, tmp_path):
@@ -563,6 +725,9 @@ class Still(gym.Env):
     observation_space = action_space = gym.spaces.Box(-1.0, 1.0, (1,))
 
 
+LEFT = []
+
+
 def test_1_registers_imports_and_replaces(tmp_path, monkeypatch):
     gym.register("KitInner-v0", entry_point=Still)
     (tmp_path / "inner_env.py").write_text("import gymnasium as gym\\n"
@@ -583,7 +748,9 @@ def test_2_finds_all_as_before_test_1_but_the_installed_module():
 
 
 def test_3_leaves_a_run_folder_held(ddpg, tmp_path):
-    ddpg.hold([tmp_path])
+    args = ddpg.parse_args(["--output-dir", str(tmp_path), "--run-name", "r"])
+    LEFT.append(ddpg.run_folders(args, [1], ddpg.torch.device("cpu"), 0))
+    LEFT[-1].__enter__()  # (a block never left: the module keeps it, so that no collection ends it)
     assert ddpg.HELD
 
 
