@@ -269,7 +269,7 @@ def set_up_torch(args):
     if args.torch_deterministic:  # (imports torch's compiler stack, about 3 s, so only when asked)
         torch.use_deterministic_algorithms(True)
     torch.set_flush_denormal(True)  # dead ReLUs' Adam moments decay into them: slow on CPUs
-    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", os.getcwd())  # else Adam's first step: /tmp
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", os.getcwd())  # else one in the temp folder
     auto = "cuda" if torch.cuda.is_available() else "cpu"
     return torch.device(auto if args.device == "auto" else args.device)
 
