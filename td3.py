@@ -404,9 +404,11 @@ def parse_args(argv=None):
     given, saved, step, algo = vars(parser.parse_args(argv)), {}, None, ALGO
     if given.get("resume"):
         path, seed = given["resume"], given.get("seed")
-        pattern, files = re.escape(path).replace(re.escape("{seed}"), r"(\d+)"), glob.glob(path.replace("{seed}", "*"))
-        found = [int(m[1]) for m in (re.fullmatch(pattern, p) for p in files) if m and "{seed}" in path]
-        ckpt = load_checkpoint(path.replace("{seed}", str(seed if seed is not None else min(found, default="{seed}"))))
+        if "{seed}" in path and seed is None:  # the group of the lowest seed whose checkpoint is there
+            pattern = re.escape(path).replace(re.escape("{seed}"), r"(\d+)")
+            matches = (re.fullmatch(pattern, p) for p in glob.glob(path.replace("{seed}", "*")))
+            seed = min((int(m[1]) for m in matches if m), default="{seed}")
+        ckpt = load_checkpoint(path.replace("{seed}", str(seed)))
         step, algo = ckpt.get("step"), ckpt.get("algo")
         saved = {k: v for k, v in ckpt.get("args", {}).items() if k in Args.__dataclass_fields__}
         saved = {**saved, "stop_after_step": 0, **({} if "{seed}" in path else {"seed": ckpt["seed"], "num_seeds": 1})}
