@@ -30,6 +30,15 @@ def train(module, *argv):
     return module.main([str(a) for a in FAST + list(argv)])
 
 
+def resume(module, path, *argv):
+    """main(["--resume", path, *argv]) in-process, run to its end: the run's own one-line stop (a SystemExit, say
+    on a non-finite loss from rows a broken resume left unset) fails the test as an assertion."""
+    try:
+        return module.main(["--resume", str(path), *map(str, argv)])
+    except SystemExit as stop:
+        raise AssertionError(f"the resumed run stopped: {stop}") from None
+
+
 def run(module, tmp_path, name, *argv):
     """A new run named `name` under tmp_path."""
     return train(module, "--output-dir", tmp_path, "--run-name", name, *argv)
@@ -132,7 +141,7 @@ def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path, capsys):
     assert_run_files(tmp_path / "split")
     assert len(rows(tmp_path / "split" / "metrics.csv")) == 5  # rows at 200, 400, ..., 1000
     capsys.readouterr()
-    algo.main(["--resume", str(tmp_path / "split" / "model.pt")])
+    resume(algo, tmp_path / "split" / "model.pt")
     assert "mid-episode" not in capsys.readouterr().out
     assert_same_runs([tmp_path / "split"], [tmp_path / "whole"])
 
@@ -170,7 +179,7 @@ def test_resume_with_more_steps_extends_a_finished_run(ddpg, tmp_path):
     first run's end, which draws nothing of training's random streams)."""
     run(ddpg, tmp_path, "whole", "--total-timesteps", 1000)
     run(ddpg, tmp_path, "r", "--total-timesteps", 600)
-    result = ddpg.main(["--resume", str(tmp_path / "r" / "model.pt"), "--total-timesteps", "1000"])
+    result = resume(ddpg, tmp_path / "r" / "model.pt", "--total-timesteps", 1000)
     assert result["step"] == 1000
     extended, whole = rows(tmp_path / "r" / "metrics.csv"), rows(tmp_path / "whole" / "metrics.csv")
     assert [int(r["step"]) for r in extended] == [200, 400, 600, 800, 1000]
@@ -263,7 +272,7 @@ def test_the_printed_resume_alone_continues_the_run_as_unbroken(td3, unbroken, t
     assert len(set(printed)) == 1, f"the stop's output names {printed or 'no'} --resume path: {output.out[-500:]}"
     assert ("{seed}" in printed[0]) == (layout != "alone"), printed
     monkeypatch.undo()
-    resumed = td3.main(["--resume", printed[0]])
+    resumed = resume(td3, printed[0])
     assert resumed["step"] == 600 and len(resumed["run_dirs"]) == len(unbroken(layout))
     assert_same_runs(resumed["run_dirs"], unbroken(layout))
 
@@ -314,7 +323,7 @@ def test_a_kill_during_a_checkpoint_leaves_a_checkpoint_that_resumes_exactly(td3
     monkeypatch.undo()
     assert load_ckpt(tmp_path / "r" / "model.pt")["step"] == (800 if where == "after-the-rename" else 400)
     assert (tmp_path / "r" / "model.pt.tmp").exists() == (where != "after-the-rename")
-    td3.main(["--resume", str(tmp_path / "r" / "model.pt")])
+    resume(td3, tmp_path / "r" / "model.pt")
     assert_same_runs([tmp_path / "r"], [tmp_path / "whole"])
 
 
@@ -335,7 +344,7 @@ def test_a_kill_while_a_group_writes_its_checkpoints_leaves_every_seed_at_the_la
     monkeypatch.undo()
     assert load_ckpt(tmp_path / "r1" / "model.pt.tmp")["step"] == 800  # (written before the kill)
     assert [load_ckpt(tmp_path / f"r{seed}" / "model.pt")["step"] for seed in (1, 2)] == [400, 400]
-    result = td3.main(["--resume", str(tmp_path / "r{seed}" / "model.pt")])
+    result = resume(td3, tmp_path / "r{seed}" / "model.pt")
     assert result["run_dirs"] == [str(tmp_path / f"r{seed}") for seed in (1, 2)]
     for folder in map(Path, result["run_dirs"]):
         assert [int(r["step"]) for r in rows(folder / "metrics.csv")] == list(range(200, 1201, 200)), folder
@@ -578,7 +587,7 @@ def test_a_wrapped_buffer_resumes_exactly_under_its_own_buffer_size_alone(td3, t
     assert load_ckpt(path)["buffer"]["rows"].shape[0] == 600 and load_ckpt(path)["buffer"]["added"] == 1000
     assert refusal(td3, path, "--buffer-size", 300).startswith(
         "td3.py: error: --buffer-size 300 is not its checkpoint's 600: a resume keeps the run's flags")
-    td3.main(["--resume", str(path)])
+    resume(td3, path)
     assert_same_runs([tmp_path / "r"], [tmp_path / "whole"])
 
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from algo_helpers import FAST, error_of, load_ckpt, read_metrics, run_main
-from test_resilience import STATE, folder_bytes, resume_and_save, rows, same_state
+from test_resilience import STATE, folder_bytes, resume, resume_and_save, rows, same_state
 
 OBS, ACT, BATCH, SEEDS = 5, 2, 64, [4, 5, 6]
 VARIANTS = {"ddpg": ("ddpg", []), "td3": ("td3", []), "ddpgpp": ("ddpgpp", []),
@@ -243,7 +243,7 @@ def test_a_group_stops_and_resumes_exactly(ddpgpp, tmp_path):
     group_run(ddpgpp, tmp_path, "whole__s{seed}", "--total-timesteps", 1400, "--num-seeds", 2, "--propensity")
     group_run(ddpgpp, tmp_path, "split__s{seed}", "--total-timesteps", 1400, "--num-seeds", 2, "--propensity",
               "--stop-after-step", 1000)
-    ddpgpp.main(["--resume", str(tmp_path / "split__s{seed}" / "model.pt")])
+    resume(ddpgpp, tmp_path / "split__s{seed}" / "model.pt")
     for seed in (1, 2):
         assert rows(tmp_path / f"split__s{seed}" / "metrics.csv") == rows(tmp_path / f"whole__s{seed}" / "metrics.csv")
         whole, split = (load_ckpt(tmp_path / f"{n}__s{seed}" / "model.pt") for n in ("whole", "split"))
@@ -406,13 +406,13 @@ def test_a_seed_whose_loss_goes_non_finite_stops_the_run_in_one_line_naming_that
                                             "--checkpoint-every", 400))
     assert message.startswith("ddpg.py: error: seed 2: non-finite critic_loss in steps 601-800") and "\n" not in message
     assert "seed 1" not in message and "seed 3" not in message and "step 400" in message
-    [resume] = re.findall(r"--resume (\S+)", message)
-    assert resume == str(tmp_path / "r__s{seed}" / "model.pt")
+    [path] = re.findall(r"--resume (\S+)", message)
+    assert path == str(tmp_path / "r__s{seed}" / "model.pt")
     assert {p.name for p in tmp_path.rglob("*") if p.is_file()} == {"config.json", "metrics.csv", "model.pt", ".lock"}
     steps = {s: [int(r["step"]) for r in read_metrics(tmp_path / f"r__s{s}" / "metrics.csv")] for s in (1, 2, 3)}
     assert steps[2] == [200, 400, 600, 800] and all(set(steps[s]) <= {200, 400, 600, 800} for s in (1, 3))
     assert [load_ckpt(tmp_path / f"r__s{s}" / "model.pt")["step"] for s in (1, 2, 3)] == [400] * 3
-    assert ddpg.main(["--resume", resume, "--stop-after-step", "600"])["step"] == 600
+    assert resume(ddpg, path, "--stop-after-step", 600)["step"] == 600
     for s in (1, 2, 3):
         assert [int(r["step"]) for r in read_metrics(tmp_path / f"r__s{s}" / "metrics.csv")] == [200, 400, 600]
         ckpt = load_ckpt(tmp_path / f"r__s{s}" / "model.pt")
