@@ -38,8 +38,8 @@ def flag(default, help, domain=None):
 class Args:  # every flag: the algorithm's, then the run's records' and the process's
     env: str = flag("Hopper-v4", "gymnasium env id with bounded Box actions, or module:Env-v0 for"
                                  " an env that importing module registers (also --env-id)")
-    seed: int = flag(1, "first run's seed (--eval-only: the checkpoint's unless given)", "[0, inf)")
-    num_seeds: int = flag(1, "train seeds --seed .. --seed+K-1 in lockstep, a run each", "[1, inf)")
+    seed: int = flag(1, "first run's seed (--eval-only: the checkpoint's unless given)", "[0, 2e9]")
+    num_seeds: int = flag(1, "train seeds --seed .. --seed+K-1 in lockstep, a run each", "[1, 1e6]")
     total_timesteps: int = flag(1_000_000, "environment steps to train for", "[1, inf)")
     learning_starts: int = flag(1000, "burn-in: uniform random actions", "[0, --total-timesteps)")
     batch_size: int = flag(100, "minibatch size", "[1, --buffer-size]")
@@ -57,7 +57,7 @@ class Args:  # every flag: the algorithm's, then the run's records' and the proc
     propensity_l2: float = flag(0.005, "L2 penalty c of the classifier: + c |w|^2", "(0, inf)")
     propensity_steps: int = flag(4, "Newton steps of the classifier on each minibatch", "[1, inf)")
     eval_every: int = flag(5000, "steps between deterministic evaluations", "[1, inf)")
-    eval_episodes: int = flag(10, "episodes of each evaluation, seeded seed + 100 + i", "[1, inf)")
+    eval_episodes: int = flag(10, "episodes of each evaluation, seeded seed + 100 + i", "[1, 1e6]")
     # The run's records: its folders, logs, checkpoints and mirrors (the plumbing below the fence)
     log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
     output_dir: str = flag("runs", "folder that holds the run folders")
@@ -433,16 +433,12 @@ CHANGEABLE = {"total_timesteps", "stop_after_step", "checkpoint_every", "log_eve
 START, HELD = int(time.time()), []  # the start, in default run names; the run folders' .lock files, held open
 
 
-class Parser(argparse.ArgumentParser):
-    def error(self, message):  # a mistyped flag: one line, not argparse's whole usage block
-        fail(f"{message} (usage: {self.prog} [flags]; see --help)")
-
-
 def parse_args(argv=None):
     """The flags, each in its domain, none that cannot go together: bad input ends here in one line, exit status 1.
     --resume PATH takes the flags of its checkpoint (with {seed}: --seed's, or the lowest seed's there, which name its
     group); a flag given beside it may differ from the checkpoint's only if it is CHANGEABLE."""
-    parser = Parser(prog=Path(__file__).name, description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog=Path(__file__).name, description=__doc__.split("\n\n")[0])
+    parser.error = lambda message: fail(f"{message} (usage: {parser.prog} [flags]; see --help)")  # one line
     for f in dataclasses.fields(Args):
         kind = {"action": argparse.BooleanOptionalAction} if f.type is bool else {"type": f.type}
         domain = f" (in {f.metadata['domain']})" * bool(f.metadata["domain"])
@@ -471,25 +467,21 @@ def parse_args(argv=None):
         if not (above and below):
             fail(f"--{f.name.replace('_', '-')} must be in {domain}, got {value!r}")  # (nan lies in none)
     for bad, message in [  # the flags cannot work together when ...
-        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device),
-         f"--device must be auto, cpu, cuda or cuda:N, got {a.device!r}"),
+        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device), f"--device must be auto, cpu, cuda or cuda:N, got "
+                                                                 f"{a.device!r}"),
         (a.device[:4] == "cuda" and not torch.cuda.is_available(), f"--device {a.device} but CUDA is not available"),
-        (a.seed + a.num_seeds + 99 + a.eval_episodes >= 2**32, f"--seed {a.seed}: the seeds it derives (up to seed + "
-         "num-seeds + 100 + eval-episodes) must stay below 2^32, numpy's limit"),
         ("/" in a.run_name or a.run_name in (".", ".."), f"--run-name must be a folder name, without /: {a.run_name}"),
-        (a.eval_only != bool(a.checkpoint), "--eval-only needs --checkpoint PATH, read by it alone (--resume PATH "
-         "continues a run)"),
-        (a.eval_only and (a.resume or a.num_seeds > 1),
-         "--eval-only evaluates one checkpoint: no --resume or --num-seeds"),
+        (a.eval_only != bool(a.checkpoint) or a.eval_only and (a.resume or a.num_seeds > 1), "--eval-only "
+         "evaluates one --checkpoint PATH, read by it alone: no --resume (which continues a run), no --num-seeds"),
         (a.num_seeds > 1 and "{seed}" not in (a.resume or "{seed}"), "--resume of several seeds needs {seed} in it"),
+        (algo != ALGO, f"checkpoint {a.resume} is for algo {algo!r}, this run has {ALGO!r}"),
         (step is not None and a.total_timesteps < step, f"--total-timesteps ({a.total_timesteps}) is below the "
                                                         f"checkpoint's step ({step})"),
         (step is not None and 0 < a.stop_after_step <= step, f"--stop-after-step ({a.stop_after_step}) is not after "
                                                              f"the checkpoint's step ({step})"),
-        *[(wanted and not importlib.util.find_spec(package), f"{name} needs the {package} package: pip install "
-           f"{package}") for wanted, name, package in (
-              (a.tensorboard, "--tensorboard", "tensorboard"), (a.track, "--track", "wandb"))],
-        (algo != ALGO, f"checkpoint {a.resume} is for algo {algo!r}, this run has {ALGO!r}")]:
+        *[(wanted and not importlib.util.find_spec(package), f"--{name} needs the {package} package: pip install "
+           f"{package}") for wanted, name, package in ((a.tensorboard, "tensorboard", "tensorboard"),
+                                                       (a.track, "track", "wandb"))]]:
         if bad:
             fail(message)
     if a.total_timesteps == step:
@@ -515,10 +507,6 @@ def check_memory(need, device):
              "--num-seeds or a smaller --buffer-size (tools/plan.py sizes a run with cgroups and SLURM)")
 
 
-# Run folders. Promises: one writer a folder (its .lock, flock'ed until the run ends); config.json (flags, versions,
-# the file's hash, the CPU's kind; a resume adds its own); metrics.csv of whole rows (a resume drops those past its
-# checkpoint); model.pt the whole checkpoint, written aside, synced, then renamed, so that a kill or a full disk
-# leaves the last one whole; --resume PATH continues the run exactly (on CPU, from an episode's end).
 def run_dirs(args, seeds):
     """Each seed's run folder: its --resume checkpoint's, else --output-dir/--run-name with {seed} filled in (without
     {seed} in it, __s<seed> added where there are several seeds); odd characters of an env id become -."""
@@ -532,7 +520,7 @@ def run_dirs(args, seeds):
 @contextlib.contextmanager
 def run_folders(args, seeds, device, step):
     """Each seed's run folder made and held (flock on its .lock), its config.json and metrics.csv written (a resume's
-    cut back to its step); until the block ends, SIGINT or SIGTERM sets run.signal (a second Ctrl-C exits at once)."""
+    cut back to its step), its mirrors opened; until the block ends, SIGINT or SIGTERM sets run.signal."""
     run = types.SimpleNamespace(args=args, seeds=seeds, folders=run_dirs(args, seeds), signal=None, step=step or None,
                                 started=time.time(), since=time.time(), since_step=step, last=[{} for _ in seeds])
     for folder, there in ((f, next(p for p in (f, *f.parents) if p.exists())) for f in run.folders):
@@ -543,10 +531,8 @@ def run_folders(args, seeds, device, step):
                  * (folder / "model.pt").exists())
         if not there.is_dir() or not os.access(there, os.W_OK):
             fail(f"cannot make the run folder {folder}: {there} is " + ("not writable" if there.is_dir() else "a file"))
-    for folder in run.folders:  # every folder held before any is written
-        if not folder.is_dir():
-            folder.mkdir(parents=True)
-            hold(folder)
+    for folder in (f for f in run.folders if not f.is_dir()):  # every folder held before any is written
+        folder.mkdir(parents=True), hold(folder)
     for folder, seed in zip(run.folders, seeds):
         config, old = run_config(args, device, seed), json.loads((folder / "config.json").read_text()) if step else {}
         rows = [row for row in (folder / "metrics.csv").read_text().splitlines(True)[1:] if row.endswith("\n") and len(
@@ -554,7 +540,7 @@ def run_folders(args, seeds, device, step):
         write(folder / "metrics.csv", "".join([",".join(COLUMNS) + "\n", *rows]).encode(), run)
         write(folder / "config.json", json.dumps({**old, "resumes": [*old.get("resumes", []), config]} if step
                                                  else config, indent=2).encode(), run)
-    run.mirrors, closers = [], []  # each given every row: f(seed's index, row, step)
+    run.mirrors, closers = [], []  # tensorboard's and wandb's: f(seed's index, row, step), each given every row
     if args.tensorboard:
         from torch.utils.tensorboard import SummaryWriter
         writers = [SummaryWriter(str(folder)) for folder in run.folders]
@@ -568,18 +554,16 @@ def run_folders(args, seeds, device, step):
         run.mirrors += [lambda k, row, step: tracked[k].log(row, step=step)]
         closers += [tracker.finish for tracker in tracked]
 
-    def catch(signum, frame):
+    def catch(signum, frame):  # the step finishes, is saved, and the run ends; a second Ctrl-C quits at once
         if run.signal is None:
             run.signal = signal.Signals(signum).name
             print(f"\n{run.signal}: finishing this step, then saving and exiting (again to quit at once)", flush=True)
         elif signum == signal.SIGINT:  # (a repeated SIGTERM does not: a scheduler may send it to process and group)
             raise KeyboardInterrupt
-    handlers = {s: signal.signal(s, catch) for s in (signal.SIGINT, signal.SIGTERM)}
+    closers += [functools.partial(signal.signal, s, signal.signal(s, catch)) for s in (signal.SIGINT, signal.SIGTERM)]
     try:
         yield run
     finally:
-        for s, handler in handlers.items():
-            signal.signal(s, handler)
         for close in closers:
             close()
         while HELD:
@@ -608,7 +592,8 @@ def write(path, data, run, step=0, rename=True):
         return os.replace(tmp, path) if rename else tmp
     except (OSError, RuntimeError) as error:  # (torch.save reports a failed write as a RuntimeError naming no disk)
         size = tmp.stat().st_size if tmp.exists() else 0
-        tmp.unlink(missing_ok=True)
+        for other in (folder / f"{path.name}.tmp" for folder in run.folders):  # (a group's all: none was renamed)
+            other.unlink(missing_ok=True)
         full = shutil.disk_usage(next(p for p in tmp.parents if p.exists())).free <= size + 2**20
         fail(f"cannot write {path} ({'the disk is full' if full else getattr(error, 'strerror', None) or error}) at "
              f"step {step}: the run stops; {kept(run)}")
@@ -655,9 +640,8 @@ def save(run, step, updates, agent, buffer, rngs, envs, episode_ended):
     """Each seed's checkpoint, its model.pt: networks, targets, Adam's state, random streams, update count, step, the
     run's flags and its replay buffer's filled rows; every seed's written aside and synced before any is renamed."""
     def part(state, k):  # seed k's part of a state (nested dicts of tensors); a 0-dim tensor (Adam's step) whole
-        if isinstance(state, dict):
-            return {key: part(v, k) for key, v in state.items()}
-        return (state.detach()[k] if state.dim() else state).cpu().clone()
+        return {key: part(v, k) for key, v in state.items()} if isinstance(state, dict) else (
+            state.detach()[k] if state.dim() else state).cpu().clone()
     temps = []
     for k, (folder, seed) in enumerate(zip(run.folders, run.seeds)):
         state = {"algo": ALGO, "env": run.args.env, "hidden_size": run.args.hidden_size, "seed": seed,
@@ -668,12 +652,7 @@ def save(run, step, updates, agent, buffer, rngs, envs, episode_ended):
                  "rng": {"torch": rngs[k].get_state(), "env": envs[k].unwrapped.np_random.bit_generator.state,
                          "action_space": envs[k].action_space.np_random.bit_generator.state},
                  "buffer": {"rows": buffer.data[k, :buffer.size].cpu().clone(), "added": buffer.added}}
-        try:
-            temps.append(write(folder / "model.pt", functools.partial(torch.save, state), run, step, rename=False))
-        except SystemExit:  # (one seed's write failed: the others' are removed too)
-            for tmp in temps:
-                tmp.unlink()
-            raise
+        temps.append(write(folder / "model.pt", functools.partial(torch.save, state), run, step, rename=False))
     for tmp in temps:
         os.replace(tmp, tmp.with_suffix(""))
     run.step = step
@@ -682,11 +661,11 @@ def save(run, step, updates, agent, buffer, rngs, envs, episode_ended):
 def restore(args, seeds, agent, buffer, rngs, envs):
     """Each seed's networks, Adam's state, random streams and replay buffer from its checkpoint; its step, updates."""
     def stacked(parts):  # a group's state from its seeds' parts
-        if isinstance(parts[0], dict):
-            return {key: stacked([p[key] for p in parts]) for key in parts[0]}
-        return torch.stack(parts) if parts[0].dim() else parts[0]
+        return {key: stacked([p[key] for p in parts]) for key in parts[0]} if isinstance(parts[0], dict) else (
+            torch.stack(parts) if parts[0].dim() else parts[0])
     paths = [Path(args.resume.replace("{seed}", str(seed))) for seed in seeds]
-    loaded = [load_checkpoint(path, args, buffer.obs_dim, buffer.act_dim, s) for path, s in zip(paths, seeds)]
+    loaded = [load_checkpoint(path, algo=ALGO, env=args.env, hidden_size=args.hidden_size, obs_dim=buffer.obs_dim,
+                              act_dim=buffer.act_dim, seed=seed) for path, seed in zip(paths, seeds)]
     step = loaded[0]["step"]
     for bad, message in [
         (any(c["step"] != step for c in loaded), "the checkpoints are at different steps (" + ", ".join(
@@ -725,15 +704,14 @@ def finish(run, step):
             "eval_returns": returns, "eval_return": returns[0]}
 
 
-def load_checkpoint(path, args=None, obs_dim=None, act_dim=None, seed=None):
-    """The checkpoint at path (its tensors mapped), or one line: unreadable, or not of this file, env, network, seed."""
+def load_checkpoint(path, **expected):
+    """The checkpoint at path (its tensors mapped), or one line: unreadable, or not what is expected (algo, env ...)."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
-        found = {k: ckpt.get(k) for k in ("algo", "env", "hidden_size", "obs_dim", "act_dim", "seed")}
+        found = {k: ckpt.get(k) for k in expected}
     except Exception as error:  # noqa: BLE001 (a missing file, another format: either in one line)
         fail(f"cannot read checkpoint {path}: {type(error).__name__}: {error}")
-    for key, value in ({"algo": ALGO, "env": args.env, "hidden_size": args.hidden_size, "obs_dim": obs_dim,
-                        "act_dim": act_dim, **({} if seed is None else {"seed": seed})} if args else {}).items():
+    for key, value in expected.items():
         if found[key] != value:
             fail(f"checkpoint {path} is for {key} {found[key]!r}, this run has {value!r}")
     return ckpt
@@ -760,7 +738,8 @@ def run_config(args, device, seed):
 
 def evaluate_checkpoint(args, agent, eval_envs):
     """--eval-only: a checkpoint's deterministic evaluation, its episodes seeded as in its run (or from --seed)."""
-    ckpt = load_checkpoint(args.checkpoint, args, agent.actor.weights[0].shape[1], len(agent.actor.low))
+    ckpt = load_checkpoint(args.checkpoint, algo=ALGO, env=args.env, hidden_size=args.hidden_size,
+                           obs_dim=agent.actor.weights[0].shape[1], act_dim=len(agent.actor.low))
     seeds = [args.seed if args.seed_given else ckpt["seed"]]
     with torch.no_grad():
         for name, t in agent.actor.named_parameters():

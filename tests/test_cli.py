@@ -326,12 +326,12 @@ def test_tensorboard_and_track_mirror_every_finite_scalar_of_each_row_into_each_
 # ---------------------------------------------------------------------------------------------
 # The domain of each numeric flag, as specified (the files declare the same in Args)
 DOMAINS = {
-    "seed": "[0, inf)", "num_seeds": "[1, inf)", "total_timesteps": "[1, inf)",
+    "seed": "[0, 2e9]", "num_seeds": "[1, 1e6]", "total_timesteps": "[1, inf)",
     "learning_starts": "[0, --total-timesteps)", "batch_size": "[1, --buffer-size]", "buffer_size": "[1, inf)",
     "learning_rate": "(0, inf)", "gamma": "[0, 1)", "tau": "(0, 1]", "hidden_size": "[1, inf)",
     "exploration_noise": "[0, inf)", "policy_frequency": "[1, inf)", "policy_noise": "[0, inf)",
     "noise_clip": "[0, inf)", "propensity_l2": "(0, inf)", "propensity_steps": "[1, inf)", "eval_every": "[1, inf)",
-    "eval_episodes": "[1, inf)", "log_every": "[1, inf)", "threads": "[0, 1024]", "checkpoint_every": "[0, inf)",
+    "eval_episodes": "[1, 1e6]", "log_every": "[1, inf)", "threads": "[0, 1024]", "checkpoint_every": "[0, inf)",
     "stop_after_step": "[0, --total-timesteps]",
 }
 # Flags any value of which is valid (free text), and the booleans (only a malformed flag is bad)
@@ -410,7 +410,6 @@ OTHER_CASES = [  # case, the flag it is about, flags (callables get tmp_path), w
     ("env-discrete", "env", ["--env", "CartPole-v1"], ["CartPole-v1", "Discrete", "Box"]),
     ("env-empty", "env", ["--env", ""], ["unknown env"]),
     ("env-namespace", "env", ["--env", "nosuchpackage/Thing-v0"], ["unknown env", "nosuchpackage/Thing-v0"]),
-    ("seed-derived-overflow", "seed", ["--seed", str(2**32 - 100)], ["--seed", "2^32"]),
     ("device-unknown", "device", ["--device", "gpu"], ["--device", "'gpu'"]),
     ("device-index", "device", ["--device", "cuda:x"], ["--device", "'cuda:x'"]),
     ("run-name-path", "run_name", ["--run-name", "a/b"], ["--run-name", "without /"]),

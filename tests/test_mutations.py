@@ -212,13 +212,13 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
         "td3.py", 'tmp = Path(f"{path}.tmp")', "tmp = Path(path)",
         [SYNCED]),
     "ddpgpp-failed-write-leaves-its-file": (
-        "ddpgpp.py", "tmp.unlink(missing_ok=True)", "tmp.exists()",
+        "ddpgpp.py", "other.unlink(missing_ok=True)", "other.exists()",
         [RESOURCES + "test_a_failed_checkpoint_stops_the_run_at_once_leaving_no_file_that_no_checkpoint_names[800]"]),
     "td3-memory-unchecked": (
         "td3.py", "if free and need > 0.9 * free:", "if free and need > 10 * free:",
         [GROUP_MEMORY]),
     "ddpgpp-sigterm-not-caught": (
-        "ddpgpp.py", "for s in (signal.SIGINT, signal.SIGTERM)}", "for s in (signal.SIGINT,)}",
+        "ddpgpp.py", "for s in (signal.SIGINT, signal.SIGTERM)]", "for s in (signal.SIGINT,)]",
         [RES + "test_a_signal_leaves_a_checkpoint_and_a_valid_csv[15]"]),
     "ddpg-non-finite-names-the-first-seed": (
         "ddpg.py", 'fail(f"seed {run.seeds[k]}: non-finite', 'fail(f"seed {run.seeds[0]}: non-finite',

@@ -19,6 +19,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -556,6 +557,40 @@ def test_bench_against_another_checkout_gives_each_configurations_ratio(tmp_path
     for cells in rows:
         assert cells[1].strip() == "100" and all(0 < float(c.split()[0]) < math.inf for c in cells[2:4]), cells
 
+
+
+def test_bench_times_cleanrls_file_and_td3_as_their_users_run_them(tmp_path, monkeypatch):
+    """`run.sh bench --cleanrl DIR` starts CleanRL's TD3 file with DIR's own Python, from DIR's checkout (PYTHONPATH),
+    and td3.py with this Python, both in the user's environment without any variable the kit sets (threads, OpenMP
+    waits, MKL and ATen settings, torch's caches), the same env, batch and learning starts, two budgets apart by the
+    steps timed; the rate is the steps over the difference of the two processes' wall times."""
+    kit_variables = {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "KMP_BLOCKTIME": "0",
+                     "ATEN_CPU_CAPABILITY": "avx2", "TORCHINDUCTOR_CACHE_DIR": str(tmp_path)}
+    for name, value in {**kit_variables, "A_USER_SETTING": "kept"}.items():
+        monkeypatch.setenv(name, value)
+    bench = tool("bench", monkeypatch)
+    (tmp_path / "cleanrl").mkdir()
+    (tmp_path / "cleanrl" / "td3_continuous_action.py").write_text("")
+    bench.A = bench.parse(["--cleanrl", str(tmp_path), "--env", "Walker2d-v4", "--learning-starts", "700"])
+    calls = []
+
+    def run(cmd, cwd, env, **kwargs):  # a process whose wall time is 50 ms per 1000 steps of its budget
+        calls.append((cmd, env))
+        time.sleep(int(cmd[cmd.index("--total-timesteps") + 1]) / 2e4)
+    monkeypatch.setattr(bench.subprocess, "run", run)
+    rates = [bench.process_rate(command, 1, 600) for command in (bench.cleanrl_command("256"),
+                                                                    bench.kit_command("256", 1))]
+    assert all(0 < rate < math.inf for rate in rates)
+    assert [cmd[:2] for cmd, _ in calls[::2]] == [
+        [str(tmp_path / ".venv" / "bin" / "python"), str(tmp_path / "cleanrl" / "td3_continuous_action.py")],
+        [sys.executable, str(ROOT / "td3.py")]]
+    for cmd, env in calls:
+        assert not set(env) & set(kit_variables) and env["A_USER_SETTING"] == "kept"
+        flag = {"--env-id": "Walker2d-v4", "--env": "Walker2d-v4", "--learning-starts": "700", "--batch-size": "256"}
+        assert all(cmd[cmd.index(f) + 1] == v for f, v in flag.items() if f in cmd) and "--batch-size" in cmd
+    assert [env.get("PYTHONPATH") for _, env in calls[::2]] == [str(tmp_path), os.environ.get("PYTHONPATH")]
+    totals = [int(cmd[cmd.index("--total-timesteps") + 1]) for cmd, _ in calls]
+    assert totals[1] - totals[0] == totals[3] - totals[2] == 600
 
 # The smoke grid's process (Pendulum-v1, ddpgpp, hidden 256, 2 seeds, 2000 steps), sized by hand: the buffers
 # 2 x 2000 rows x 36 bytes; per seed an actor 3-256-256-1 (67073 weights and biases) and two critics 4-256-256-1

@@ -1,14 +1,18 @@
 """The speed benchmark (./run.sh bench): seed-steps per second after learning starts of each file (and ddpgpp.py
 --propensity) for K seeds in one process, median of --rounds short in-process runs taken round-robin, and the
 costs beside it: the matmul FLOPs of a seed-step, --propensity's share at each K, the per-seed random streams,
-torch.set_flush_denormal on and off, CleanRL's TD3 file (--cleanrl DIR) in the same rounds, and the kit's files
-of another checkout (--against DIR: a worktree of an earlier commit, say) in the same rounds, each configuration's
-ratio to it. docs/speed.md reads one run.
+torch.set_flush_denormal on and off, and the kit's files of another checkout (--against DIR: a worktree of an
+earlier commit, say) in the same rounds, each configuration's ratio to it. docs/speed.md reads one run.
+
+--cleanrl DIR instead times CleanRL's td3_continuous_action.py (DIR: a CleanRL checkout with its own .venv) against
+td3.py as their users would run them: whole processes, each in its own Python and an environment without the
+variables the kit sets, the update phase's rate from two budgets of one command (start-up, the random phase and the
+end cancel), rounds interleaved; one seed at each --batches, and td3.py --num-seeds K at the largest of --ks.
 
     ./run.sh bench [--env E] [--rounds N] [--steps N] [--learning-starts N] [--ks 'K ...'] [--batches 'B ...']
                    [--cleanrl DIR] [--against DIR] [-- flags for every run]
 
-It runs the files through their main(argv) alone."""
+It runs the files through their main(argv) alone (but --cleanrl's processes)."""
 import argparse
 import contextlib
 import csv
@@ -25,6 +29,8 @@ from pathlib import Path
 import kit
 
 kit.require()
+KIT_VARIABLES = ("OMP_", "KMP_", "GOMP_", "MKL_", "ATEN_", "TORCH", "PYTORCH_")  # threads, waits, kernels, caches
+USER_ENV = {k: v for k, v in os.environ.items() if not k.startswith(KIT_VARIABLES)}  # as a program's user has it
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the files set it, before torch starts its threads
 import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
@@ -87,19 +93,58 @@ def seed_sps(name, flags, k, out):
     return k * statistics.median(float(r["sps"]) for r in rows[1:-1] or rows)
 
 
-def cleanrl_sps(batch):
-    """CleanRL's td3_continuous_action.py in its own venv, same env, batch, learning starts and threads: the
-    training rate from the wall times of two runs that differ only in their length."""
+def cleanrl_command(batch):
+    """CleanRL's TD3 file as its README runs it (from its checkout, its own venv and packages), at the kit's env,
+    batch and learning starts; and the environment its process gets: the user's, none of the kit's variables."""
+    root = Path(A.cleanrl)
+    script = next(p for p in (root / "cleanrl" / "td3_continuous_action.py", root / "td3_continuous_action.py")
+                  if p.is_file())
+    return ([str(root / ".venv" / "bin" / "python"), str(script), "--env-id", A.env, "--learning-starts",
+             str(A.learning_starts), "--batch-size", batch, "--no-cuda"], {**USER_ENV, "PYTHONPATH": str(root)})
+
+
+def kit_command(batch, k):
+    """td3.py as its user runs it (this Python, the user's environment: the file sets its own), K seeds, the same
+    env, batch and learning starts; no evaluation but the final one (of one episode) and no model.pt, as CleanRL's."""
+    return ([sys.executable, str(kit.ROOT / "td3.py"), "--env", A.env, "--learning-starts", str(A.learning_starts),
+             "--batch-size", batch, "--num-seeds", str(k), "--eval-every", str(10**9), "--eval-episodes", "1",
+             "--no-save-model", "--output-dir", "runs"], USER_ENV)
+
+
+def process_rate(command, seeds, steps):
+    """Seed-steps per second of a whole program as its user times it: the wall times of two runs of one command
+    that differ only in --total-timesteps (learning starts + 300, and `steps` more)."""
+    cmd, env = command
     times = []
-    for n in (300, 300 + 2 * A.steps):
+    for total in (A.learning_starts + 300, A.learning_starts + 300 + steps):
         with tempfile.TemporaryDirectory() as cwd:
             t = time.perf_counter()
-            subprocess.run([f"{A.cleanrl}/.venv/bin/python", f"{A.cleanrl}/td3_continuous_action.py", "--env-id",
-                            A.env, "--total-timesteps", str(A.learning_starts + n), "--learning-starts",
-                            str(A.learning_starts), "--batch-size", batch, "--no-cuda"],
-                           cwd=cwd, env={**os.environ, "PYTHONPATH": A.cleanrl}, check=True, capture_output=True)
+            subprocess.run([*cmd, "--total-timesteps", str(total)], cwd=cwd, env=env, check=True, capture_output=True)
             times.append(time.perf_counter() - t)
-    return 2 * A.steps / (times[1] - times[0])
+    return seeds * steps / (times[1] - times[0])
+
+
+def compare_with_cleanrl():
+    """--cleanrl: CleanRL's file and td3.py one seed at each batch, then td3.py at K = max(--ks) at the first batch,
+    round-robin; each rate, and td3.py's over CleanRL's at the same batch within each round."""
+    k, clean = max(A.ks), "CleanRL td3_continuous_action.py"
+    runs = [(f"{name}, batch {b}", command(b), 1, 2 * A.steps, b) for b in A.batches
+            for name, command in ((clean, cleanrl_command), ("td3.py", lambda b: kit_command(b, 1)))]
+    b = A.batches[0]
+    runs += [(f"td3.py --num-seeds {k}, batch {b}", kit_command(b, k), k, max(2 * A.steps // k, 100), b)] * (k > 1)
+    rates = {label: [] for label, *_ in runs}
+    for i in range(A.rounds):
+        for label, command, seeds, steps, _ in runs:
+            rates[label].append(process_rate(command, seeds, steps))
+            print(f"round {i + 1}/{A.rounds}: {label}: {rates[label][-1]:.0f} seed-steps/s", file=sys.stderr)
+    print(f"\n{A.env}, whole processes, each in its own Python and environment: seed-steps per second of the update "
+          f"phase (two budgets, learning starts {A.learning_starts}), {A.rounds} rounds, median (min-max); over "
+          "CleanRL at the same batch, the median (min-max) of the rounds' ratios:\n")
+    print("| program | seed-steps/s | over CleanRL |\n| --- | ---: | ---: |")
+    for label, _, _, _, b in runs:
+        values, ratios = rates[label], sorted(x / y for x, y in zip(rates[label], rates[f"{clean}, batch {b}"]))
+        print(f"| {label} | {statistics.median(values):.0f} ({min(values):.0f}-{max(values):.0f}) | "
+              f"{statistics.median(ratios):.2f}x ({ratios[0]:.2f}-{ratios[-1]:.2f}) |")
 
 
 def flush_ab(on, out):
@@ -115,9 +160,9 @@ def flush_ab(on, out):
 
 
 def measure(configs):
-    """Every configuration's seed-steps per second in each round, the denormal A/B, CleanRL's rate, and the
-    matmul FLOPs of a seed-step (two short single-seed runs, per extra step)."""
-    sps, denormal, clean = {(label, b, k): [] for _, _, label, b, k in configs}, {True: [], False: []}, []
+    """Every configuration's seed-steps per second in each round, the denormal A/B, and the matmul FLOPs of a
+    seed-step (two short single-seed runs, per extra step)."""
+    sps, denormal = {(label, b, k): [] for _, _, label, b, k in configs}, {True: [], False: []}
     flops = {}
     swapped = [c for pair in zip(configs[1::2], configs[::2]) for c in pair]  # (--against: theirs first)
     with tempfile.TemporaryDirectory() as out:
@@ -128,8 +173,6 @@ def measure(configs):
                       file=sys.stderr)
             for on in (True, False):
                 denormal[on].append(flush_ab(on, out))
-            if A.cleanrl:
-                clean.append(cleanrl_sps("100"))
         for name, flags, label, b, _ in configs:
             if (label, b) not in flops and not label.startswith("against "):  # (the same FLOPs as this checkout's)
                 counts = []
@@ -138,7 +181,7 @@ def measure(configs):
                         train(name, flags, total, out, 10)
                     counts.append(counter.get_total_flops())
                 flops[label, b] = (counts[1] - counts[0]) / 20
-    return sps, denormal, clean, flops
+    return sps, denormal, flops
 
 
 def print_against(sps):
@@ -213,12 +256,14 @@ def per_seed_streams(med):
 
 
 def main():
+    if A.cleanrl:
+        return compare_with_cleanrl()
     configs = [(name, flags + ["--batch-size", b], label, b, k)
                for b in A.batches for name, flags, label in FILES for k in A.ks]
     if A.against:  # each configuration beside the same one of --against's files, which goes first in odd rounds
         configs = [c for name, flags, label, b, k in configs
                    for c in [(name, flags, label, b, k), (f"{A.against}/{name}.py", flags, "against " + label, b, k)]]
-    sps, denormal, clean, flops = measure(configs)
+    sps, denormal, flops = measure(configs)
     med = print_table(sps, flops)
     if A.against:
         print_against(sps)
@@ -228,11 +273,6 @@ def main():
     print(f"torch.set_flush_denormal(True): td3.py batch 100, one seed, steps {A.learning_starts + A.steps}-"
           f"{A.learning_starts + 2 * A.steps}: {on:.0f} SPS against {off:.0f} without ({on / off:.2f}x; by round: "
           f"{by_round})")
-    if A.cleanrl:
-        c, best = statistics.median(clean), max(A.ks, key=lambda k: med["td3.py", "100", k])
-        print(f"CleanRL td3_continuous_action.py ({A.cleanrl}), batch 100, one seed: {c:.0f} SPS "
-              f"({min(clean):.0f}-{max(clean):.0f}); td3.py {med['td3.py', '100', A.ks[0]] / c:.2f}x at K={A.ks[0]}, "
-              f"{med['td3.py', '100', best] / c:.2f}x at K={best} (seed-steps)")
 
 
 if __name__ == "__main__":
