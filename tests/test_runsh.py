@@ -558,7 +558,6 @@ def test_bench_against_another_checkout_gives_each_configurations_ratio(tmp_path
         assert cells[1].strip() == "100" and all(0 < float(c.split()[0]) < math.inf for c in cells[2:4]), cells
 
 
-
 def test_bench_times_cleanrls_file_and_td3_as_their_users_run_them(tmp_path, monkeypatch):
     """`run.sh bench --cleanrl DIR` starts CleanRL's TD3 file with DIR's own Python, from DIR's checkout (PYTHONPATH),
     and td3.py with this Python, both in the user's environment without any variable the kit sets (threads, OpenMP
@@ -577,6 +576,7 @@ def test_bench_times_cleanrls_file_and_td3_as_their_users_run_them(tmp_path, mon
     def run(cmd, cwd, env, **kwargs):  # a process whose wall time is 50 ms per 1000 steps of its budget
         calls.append((cmd, env))
         time.sleep(int(cmd[cmd.index("--total-timesteps") + 1]) / 2e4)
+        return subprocess.CompletedProcess(cmd, 0)
     monkeypatch.setattr(bench.subprocess, "run", run)
     rates = [bench.process_rate(command, 1, 600) for command in (bench.cleanrl_command("256"),
                                                                     bench.kit_command("256", 1))]
@@ -591,6 +591,24 @@ def test_bench_times_cleanrls_file_and_td3_as_their_users_run_them(tmp_path, mon
     assert [env.get("PYTHONPATH") for _, env in calls[::2]] == [str(tmp_path), os.environ.get("PYTHONPATH")]
     totals = [int(cmd[cmd.index("--total-timesteps") + 1]) for cmd, _ in calls]
     assert totals[1] - totals[0] == totals[3] - totals[2] == 600
+
+
+def test_bench_profile_gives_each_files_step_in_phases_and_the_updates_shares():
+    """`run.sh bench --profile`: a row per file, batch and K, at the threads the file takes for K seeds, with each
+    phase's ms (positive) and the update's matmul, Adam and other shares of its self time (percentages adding to 100,
+    the matmuls a part of every update)."""
+    result = run_child(["bash", str(RUN_SH), "bench", "--profile", "--env", "Pendulum-v1", "--ks", "1 2",
+                        "--batches", "64"], 300, env={**os.environ, "PYTHON": sys.executable})
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = [line.split("|")[1:-1] for line in result.stdout.splitlines() if line.startswith("| ") and ".py" in line]
+    assert [(c[0].strip(), c[1].strip(), c[2].strip()) for c in rows] == [
+        (f"{name}.py{flag}", "64", k) for name, flag in (("ddpg", ""), ("td3", ""), ("ddpgpp", ""),
+                                                         ("ddpgpp", " --propensity")) for k in ("1", "2")]
+    for cells in rows:
+        assert int(cells[3]) == min(int(cells[2]), len(os.sched_getaffinity(0)))
+        assert all(float(c) > 0 for c in cells[4:8]), cells
+        shares = [int(c.strip().rstrip("%")) for c in cells[8:]]
+        assert shares[0] > 0 and abs(sum(shares) - 100) <= 2, cells
 
 # The smoke grid's process (Pendulum-v1, ddpgpp, hidden 256, 2 seeds, 2000 steps), sized by hand: the buffers
 # 2 x 2000 rows x 36 bytes; per seed an actor 3-256-256-1 (67073 weights and biases) and two critics 4-256-256-1

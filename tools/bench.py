@@ -8,9 +8,10 @@ earlier commit, say) in the same rounds, each configuration's ratio to it. docs/
 td3.py as their users would run them: whole processes, each in its own Python and an environment without the
 variables the kit sets, the update phase's rate from two budgets of one command (start-up, the random phase and the
 end cancel), rounds interleaved; one seed at each --batches, and td3.py --num-seeds K at the largest of --ks.
+--profile instead says where a step's time goes: each phase of a step in ms, and the update's matmul and Adam shares.
 
     ./run.sh bench [--env E] [--rounds N] [--steps N] [--learning-starts N] [--ks 'K ...'] [--batches 'B ...']
-                   [--cleanrl DIR] [--against DIR] [-- flags for every run]
+                   [--cleanrl DIR | --profile] [--against DIR] [-- flags ...]
 
 It runs the files through their main(argv) alone (but --cleanrl's processes)."""
 import argparse
@@ -44,7 +45,7 @@ modules = {}
 class Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, as run.sh's other refusals
         raise SystemExit(f"run.sh: error: bench takes --env ENV --rounds N --steps N --learning-starts N --ks 'K ...' "
-                         f"--batches 'B ...' --cleanrl DIR --against DIR [-- flags for every run], got {message}")
+                         f"--batches 'B ...' --cleanrl DIR --profile --against DIR [-- flags], got {message}")
 
 
 def parse(argv):
@@ -52,6 +53,7 @@ def parse(argv):
     for flag, default in (("--env", "Hopper-v4"), ("--ks", "1 2 4 8 16"), ("--batches", "100 256"),
                           ("--cleanrl", ""), ("--against", "")):
         parser.add_argument(flag, default=default)
+    parser.add_argument("--profile", action="store_true")
     for flag, default in (("--rounds", 3), ("--steps", 1200), ("--learning-starts", 300)):
         parser.add_argument(flag, type=int, default=default)
     ours, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
@@ -119,7 +121,9 @@ def process_rate(command, seeds, steps):
     for total in (A.learning_starts + 300, A.learning_starts + 300 + steps):
         with tempfile.TemporaryDirectory() as cwd:
             t = time.perf_counter()
-            subprocess.run([*cmd, "--total-timesteps", str(total)], cwd=cwd, env=env, check=True, capture_output=True)
+            done = subprocess.run([*cmd, "--total-timesteps", str(total)], cwd=cwd, env=env, capture_output=True)
+            if done.returncode:
+                sys.exit(f"bench: {' '.join(cmd)} failed: {done.stderr.decode()[-2000:]}")
             times.append(time.perf_counter() - t)
     return seeds * steps / (times[1] - times[0])
 
@@ -146,6 +150,67 @@ def compare_with_cleanrl():
         print(f"| {label} | {statistics.median(values):.0f} ({min(values):.0f}-{max(values):.0f}) | "
               f"{statistics.median(ratios):.2f}x ({ratios[0]:.2f}-{ratios[-1]:.2f}) |")
 
+
+def profile_step():
+    """--profile: where a step's time goes, per file, batch and K, at the file's threads for K seeds: the env steps,
+    acting, storing and sampling, and the update (the mean of a critic-only one and one with the actor, as at policy
+    frequency 2), in ms per step; and the update's shares by torch.profiler's self time: matmuls, Adam, the rest."""
+    print(f"\n{A.env}: ms per step of K seeds (the env steps, acting, storing, sampling, the update) and the update's "
+          "shares of torch.profiler's self CPU time\n")
+    print("| file | batch | K | threads | env steps | act | store + sample | update | matmul | Adam | rest |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for b, (name, flags, label), k in ((b, f, k) for b in A.batches for f in FILES for k in A.ks):
+        print(f"| {label} | {b} | {k} | " + " | ".join(profile_row(load(name), flags, int(b), k)) + " |", flush=True)
+
+
+def ms(f, n=200):
+    """f's mean wall time in ms over n calls, after 20 unmeasured."""
+    for _ in range(20):
+        f()
+    t = time.perf_counter()
+    for _ in range(n):
+        f()
+    return 1e3 * (time.perf_counter() - t) / n
+
+
+def profile_row(m, flags, batch_size, k):
+    """--profile's cells for file m: threads, the phases' ms, the update's shares."""
+    import numpy as np
+    from torch.profiler import profile
+    groups = {"matmul": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"),
+              "Adam": ("Optimizer.step#Adam.step", "aten::_fused_adam_", "Optimizer.zero_grad#Adam.zero_grad")}
+    args = m.parse_args(["--env", A.env, "--batch-size", str(batch_size), "--num-seeds", str(k), *flags, *A.extra])
+    m.set_up_torch(args)
+    envs = [m.make_env(A.env) for _ in range(k)]
+    for i, env in enumerate(envs):
+        env.reset(seed=i), env.action_space.seed(i)
+    space, obs_dim = envs[0].action_space, envs[0].observation_space.shape[0]
+    rngs = [torch.Generator().manual_seed(i) for i in range(k)]
+    agent = m.make_agent(args, obs_dim, space.shape[0], space.low, space.high, rngs)
+    buffer = m.ReplayBuffer(k, 10_000, obs_dim, space.shape[0], torch.device("cpu"))
+    obs, zeros = np.stack([env.reset()[0] for env in envs]), np.zeros(k)
+
+    def env_steps():
+        for env in envs:
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            if terminated or truncated:
+                env.reset()
+
+    def store():
+        buffer.add(obs, np.zeros((k, space.shape[0])), zeros, zeros, obs)
+    for _ in range(2000):
+        store()
+    batch = buffer.sample(batch_size, rngs)
+    update = ms(lambda: [m.update(agent, batch, actor, args, rngs) for actor in (False, True)], 100) / 2
+    with profile() as prof:
+        for i in range(50):
+            m.update(agent, batch, i % 2 == 1, args, rngs)
+    self_time = {e.key: e.self_cpu_time_total for e in prof.key_averages()}
+    shares = {g: sum(self_time.get(key, 0) for key in keys) / sum(self_time.values()) for g, keys in groups.items()}
+    act = ms(lambda: m.act(agent.actor, obs, 0.1, rngs))
+    return [str(torch.get_num_threads()), f"{ms(env_steps):.3f}", f"{act:.3f}",
+            f"{ms(lambda: (store(), buffer.sample(batch_size, rngs))):.3f}", f"{update:.3f}",
+            f"{shares['matmul']:.0%}", f"{shares['Adam']:.0%}", f"{1 - sum(shares.values()):.0%}"]
 
 def flush_ab(on, out):
     """td3.py, batch 100, one seed: the step rate of its second --steps after the burn-in (when Adam's moments of
@@ -258,6 +323,8 @@ def per_seed_streams(med):
 def main():
     if A.cleanrl:
         return compare_with_cleanrl()
+    if A.profile:
+        return profile_step()
     configs = [(name, flags + ["--batch-size", b], label, b, k)
                for b in A.batches for name, flags, label in FILES for k in A.ks]
     if A.against:  # each configuration beside the same one of --against's files, which goes first in odd rounds
