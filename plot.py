@@ -70,7 +70,8 @@ CLEANRL_TRAIN["HalfCheetah", "td3 learning-rate-3e-4 batch-size-256 learning-sta
 # Pages that take in other experiments' runs: experiment -> the budget, envs and methods of its page, and
 # the envs some of whose methods' runs come from another experiment (env -> that experiment and those methods);
 # its own runs all count
-COVERS = {"mujoco1m": {"budget": 1000000, "envs": ("HalfCheetah-v4", "Walker2d-v4", "Hopper-v4", "Humanoid-v4"),
+COVERS = {"mujoco1m": {"budget": 1000000, "envs": ("HalfCheetah-v4", "Walker2d-v4", "Hopper-v4", "Humanoid-v4",
+                                                    "Ant-v4"),
                        "methods": ("ddpg", "td3", "ddpgpp", "ddpgpp propensity"),
                        "from": {"Hopper-v4": ("hopper", ("td3", "ddpgpp", "ddpgpp propensity"))}}}
 # The methods' names in the README's table

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = ("step,time,sps,train_return,train_length,train_episodes,eval_return,eval_std,eval_success,critic_loss,"
            "actor_loss,q_mean,propensity_accuracy,beta_mean,beta_tilde_mean,ess").split(",")
 
-# The header of the README's table of the four tasks at 1M, the first table of a COVERS page
+# The header of the README's table of the tasks at 1M, the first table of a COVERS page
 README_TABLE = "| task | DDPG | TD3 | DDPG++ | DDPG++ `--propensity` |"
 
 
@@ -304,10 +304,11 @@ def markdown_table(text, header):
 
 
 def test_the_readmes_table_is_the_one_its_page_opens_with():
-    """The README's table of the four tasks at 1M is, row for row, the first table of results/mujoco1m.md, which
-    plot.py writes from the committed runs: no number in it is typed by hand."""
+    """The README's table of the tasks at 1M is, row for row, the first table of results/mujoco1m.md, which plot.py
+    writes from the committed runs: no number in it is typed by hand."""
     readme, page = ((ROOT / name).read_text() for name in ("README.md", "results/mujoco1m.md"))
-    assert len(markdown_table(page, README_TABLE)) == 2 + 4  # a row per task
+    tasks = load_plot().COVERS["mujoco1m"]["envs"]
+    assert len(markdown_table(page, README_TABLE)) == 2 + len(tasks) >= 2 + 5  # a row per task, Ant's included
     assert markdown_table(readme, README_TABLE) == markdown_table(page, README_TABLE)
 
 
@@ -635,11 +636,11 @@ def test_page_takes_in_another_experiments_runs(tmp_path):
     assert "| Hopper-v4 | 1000000 | 3000.0 ± 0.0 (n=1): 3000 | 2752 |" in md and "policy-noise" not in md
     for note in ["unfinished: mujoco1m__HalfCheetah-v4__td3__s1 at step 5000 of 1000000"] + [
             f"missing: {env} {label}: no runs yet (mujoco1m__{env}__{label.replace(' ', '__')}__s*)"
-            for env in ("HalfCheetah-v4", "Walker2d-v4", "Hopper-v4", "Humanoid-v4")
+            for env in ("HalfCheetah-v4", "Walker2d-v4", "Hopper-v4", "Humanoid-v4", "Ant-v4")
             for label in ("ddpg", "td3", "ddpgpp", "ddpgpp propensity")
             if (env, label) != ("HalfCheetah-v4", "td3") and (env == "Hopper-v4") <= (label == "ddpg")]:
         assert f"- {note}" in md and note in stdout
-    assert sum(line.startswith("- ") for line in md.splitlines()) == 1 + 4 * 4 - 1 - 3
+    assert sum(line.startswith("- ") for line in md.splitlines()) == 1 + 5 * 4 - 1 - 3
     assert "mujoco1m: 4 runs" in stdout and "hopper: 5 runs" in stdout
 
 
