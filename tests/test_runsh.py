@@ -593,6 +593,33 @@ def test_bench_times_cleanrls_file_and_td3_as_their_users_run_them(tmp_path, mon
     assert totals[1] - totals[0] == totals[3] - totals[2] == 600
 
 
+def test_bench_divides_each_file_by_its_cleanrl_counterpart(tmp_path, monkeypatch, capsys):
+    """`run.sh bench --cleanrl DIR --files 'ddpg td3 ddpgpp'`: ddpg.py is timed against CleanRL's
+    ddpg_continuous_action.py, td3.py and ddpgpp.py against its td3_continuous_action.py, each at every batch and
+    at K seeds, every ratio over the counterpart's rate of the same round and batch."""
+    bench = tool("bench", monkeypatch)
+    (tmp_path / "cleanrl").mkdir()
+    for algo in ("ddpg", "td3"):
+        (tmp_path / "cleanrl" / f"{algo}_continuous_action.py").write_text("")
+    bench.A = bench.parse(["--cleanrl", str(tmp_path), "--files", "ddpg td3 ddpgpp", "--rounds", "1", "--ks", "1 4",
+                           "--batches", "100 256"])
+    rate = {"ddpg_continuous_action.py": 100, "td3_continuous_action.py": 50, "ddpg.py": 150, "td3.py": 60,
+            "ddpgpp.py": 40}
+    monkeypatch.setattr(bench, "process_rate", lambda command, seeds, steps: rate[Path(command[0][1]).name] * seeds)
+    bench.compare_with_cleanrl()
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and ".py" in line]
+    rows = {cells[0].strip(): cells[2].strip().split()[0] for cells in (line.split("|")[1:-1] for line in lines)}
+    assert rows == {**{f"CleanRL {a}_continuous_action.py, batch {b}": "1.00x" for a in ("ddpg", "td3")
+                       for b in ("100", "256")},
+                    **{f"{f}.py, batch {b}": ratio for f, ratio in (("ddpg", "1.50x"), ("td3", "1.20x"),
+                                                                      ("ddpgpp", "0.80x")) for b in ("100", "256")},
+                    "ddpg.py --num-seeds 4, batch 100": "6.00x", "td3.py --num-seeds 4, batch 100": "4.80x",
+                    "ddpgpp.py --num-seeds 4, batch 100": "3.20x"}
+    for bad in ("sac", ""):
+        with pytest.raises(SystemExit, match="--files"):
+            bench.parse(["--cleanrl", str(tmp_path), "--files", bad])
+
+
 def test_bench_profile_gives_each_files_step_in_phases_and_the_updates_shares():
     """`run.sh bench --profile`: a row per file, batch and K, at the threads the file takes for K seeds, with each
     phase's ms (positive) and the update's matmul, Adam and other shares of its self time (percentages adding to 100,

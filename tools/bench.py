@@ -4,14 +4,15 @@ costs beside it: the matmul FLOPs of a seed-step, --propensity's share at each K
 torch.set_flush_denormal on and off, and the kit's files of another checkout (--against DIR: a worktree of an
 earlier commit, say) in the same rounds, each configuration's ratio to it. docs/speed.md reads one run.
 
---cleanrl DIR instead times CleanRL's td3_continuous_action.py (DIR: a CleanRL checkout with its own .venv) against
-td3.py as their users would run them: whole processes, each in its own Python and an environment without the
-variables the kit sets, the update phase's rate from two budgets of one command (start-up, the random phase and the
-end cancel), rounds interleaved; one seed at each --batches, and td3.py --num-seeds K at the largest of --ks.
+--cleanrl DIR instead times each of --files (default td3) against its CleanRL counterpart (DIR: a CleanRL checkout
+with its own .venv; ddpg.py against ddpg_continuous_action.py, td3.py and ddpgpp.py against td3_continuous_action.py)
+as their users would run them: whole processes, each in its own Python and an environment without the variables the
+kit sets, the update phase's rate from two budgets of one command (start-up, the random phase and the end cancel),
+rounds interleaved; one seed at each --batches, and --num-seeds K at the largest of --ks.
 --profile instead says where a step's time goes: each phase of a step in ms, and the update's matmul and Adam shares.
 
     ./run.sh bench [--env E] [--rounds N] [--steps N] [--learning-starts N] [--ks 'K ...'] [--batches 'B ...']
-                   [--cleanrl DIR | --profile] [--against DIR] [-- flags ...]
+                   [--cleanrl DIR [--files 'ddpg td3 ddpgpp'] | --profile] [--against DIR] [-- flags ...]
 
 It runs the files through their main(argv) alone (but --cleanrl's processes)."""
 import argparse
@@ -45,13 +46,13 @@ modules = {}
 class Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, as run.sh's other refusals
         raise SystemExit(f"run.sh: error: bench takes --env ENV --rounds N --steps N --learning-starts N --ks 'K ...' "
-                         f"--batches 'B ...' --cleanrl DIR --profile --against DIR [-- flags], got {message}")
+                         f"--batches 'B ...' --cleanrl DIR --files F --profile --against DIR [-- flags], got {message}")
 
 
 def parse(argv):
     parser = Parser(prog="run.sh bench")
     for flag, default in (("--env", "Hopper-v4"), ("--ks", "1 2 4 8 16"), ("--batches", "100 256"),
-                          ("--cleanrl", ""), ("--against", "")):
+                          ("--cleanrl", ""), ("--against", ""), ("--files", "td3")):
         parser.add_argument(flag, default=default)
     parser.add_argument("--profile", action="store_true")
     for flag, default in (("--rounds", 3), ("--steps", 1200), ("--learning-starts", 300)):
@@ -62,7 +63,10 @@ def parse(argv):
         parser.error(f"--ks {args.ks!r} --batches {args.batches!r}")
     if args.against and not all((Path(args.against) / f"{name}.py").is_file() for name, _, _ in FILES):
         parser.error(f"--against {args.against!r}, a folder without the kit's ddpg.py, td3.py and ddpgpp.py")
+    if not args.files.split() or set(args.files.split()) - set(CLEANRL_FILE):
+        parser.error(f"--files {args.files!r}: some of ddpg td3 ddpgpp")
     args.extra, args.ks, args.batches = extra, [int(k) for k in args.ks.split()], args.batches.split()
+    args.files = args.files.split()
     return args
 
 
@@ -95,20 +99,23 @@ def seed_sps(name, flags, k, out):
     return k * statistics.median(float(r["sps"]) for r in rows[1:-1] or rows)
 
 
-def cleanrl_command(batch):
-    """CleanRL's TD3 file as its README runs it (from its checkout, its own venv and packages), at the kit's env,
-    batch and learning starts; and the environment its process gets: the user's, none of the kit's variables."""
-    root = Path(A.cleanrl)
-    script = next(p for p in (root / "cleanrl" / "td3_continuous_action.py", root / "td3_continuous_action.py")
-                  if p.is_file())
+CLEANRL_FILE = {"ddpg": "ddpg", "td3": "td3", "ddpgpp": "td3"}  # each kit file's CleanRL counterpart (DDPG++: twin Q)
+
+
+def cleanrl_command(batch, algo="td3"):
+    """CleanRL's file of algo (ddpg, td3) as its README runs it (from its checkout, its own venv and packages), at the
+    kit's env, batch and learning starts; and the environment its process gets: the user's, none of the kit's."""
+    root, name = Path(A.cleanrl), f"{algo}_continuous_action.py"
+    script = next(p for p in (root / "cleanrl" / name, root / name) if p.is_file())
     return ([str(root / ".venv" / "bin" / "python"), str(script), "--env-id", A.env, "--learning-starts",
              str(A.learning_starts), "--batch-size", batch, "--no-cuda"], {**USER_ENV, "PYTHONPATH": str(root)})
 
 
-def kit_command(batch, k):
-    """td3.py as its user runs it (this Python, the user's environment: the file sets its own), K seeds, the same
-    env, batch and learning starts; no evaluation but the final one (of one episode) and no model.pt, as CleanRL's."""
-    return ([sys.executable, str(kit.ROOT / "td3.py"), "--env", A.env, "--learning-starts", str(A.learning_starts),
+def kit_command(batch, k, name="td3"):
+    """A kit file as its user runs it (this Python, the user's environment: the file sets its own), K seeds, the
+    same env, batch and learning starts; no evaluation but the final one (of one episode) and no model.pt, as
+    CleanRL's."""
+    return ([sys.executable, str(kit.ROOT / f"{name}.py"), "--env", A.env, "--learning-starts", str(A.learning_starts),
              "--batch-size", batch, "--num-seeds", str(k), "--eval-every", str(10**9), "--eval-episodes", "1",
              "--no-save-model", "--output-dir", "runs"], USER_ENV)
 
@@ -129,24 +136,30 @@ def process_rate(command, seeds, steps):
 
 
 def compare_with_cleanrl():
-    """--cleanrl: CleanRL's file and td3.py one seed at each batch, then td3.py at K = max(--ks) at the first batch,
-    round-robin; each rate, and td3.py's over CleanRL's at the same batch within each round."""
-    k, clean = max(A.ks), "CleanRL td3_continuous_action.py"
-    runs = [(f"{name}, batch {b}", command(b), 1, 2 * A.steps, b) for b in A.batches
-            for name, command in ((clean, cleanrl_command), ("td3.py", lambda b: kit_command(b, 1)))]
+    """--cleanrl: CleanRL's files and each of --files one seed at each batch, then each at K = max(--ks) at the
+    first batch, round-robin; each rate, and each file's over its CleanRL counterpart's at the same batch within each
+    round."""
+    k, clean = max(A.ks), "CleanRL {}_continuous_action.py".format
+    cleanrls = sorted({CLEANRL_FILE[f] for f in A.files})
+    runs = [(f"{clean(algo)}, batch {b}", cleanrl_command(b, algo), 1, 2 * A.steps, b, algo) for b in A.batches
+            for algo in cleanrls]
+    runs += [(f"{f}.py, batch {b}", kit_command(b, 1, f), 1, 2 * A.steps, b, CLEANRL_FILE[f])
+             for b in A.batches for f in A.files]
     b = A.batches[0]
-    runs += [(f"td3.py --num-seeds {k}, batch {b}", kit_command(b, k), k, max(2 * A.steps // k, 100), b)] * (k > 1)
+    runs += [(f"{f}.py --num-seeds {k}, batch {b}", kit_command(b, k, f), k, max(2 * A.steps // k, 100), b,
+              CLEANRL_FILE[f]) for f in A.files] * (k > 1)
     rates = {label: [] for label, *_ in runs}
     for i in range(A.rounds):
-        for label, command, seeds, steps, _ in runs:
+        for label, command, seeds, steps, *_ in runs:
             rates[label].append(process_rate(command, seeds, steps))
             print(f"round {i + 1}/{A.rounds}: {label}: {rates[label][-1]:.0f} seed-steps/s", file=sys.stderr)
     print(f"\n{A.env}, whole processes, each in its own Python and environment: seed-steps per second of the update "
           f"phase (two budgets, learning starts {A.learning_starts}), {A.rounds} rounds, median (min-max); over "
-          "CleanRL at the same batch, the median (min-max) of the rounds' ratios:\n")
-    print("| program | seed-steps/s | over CleanRL |\n| --- | ---: | ---: |")
-    for label, _, _, _, b in runs:
-        values, ratios = rates[label], sorted(x / y for x, y in zip(rates[label], rates[f"{clean}, batch {b}"]))
+          "its CleanRL counterpart at the same batch, the median (min-max) of the rounds' ratios:\n")
+    print("| program | seed-steps/s | over CleanRL's |\n| --- | ---: | ---: |")
+    for label, _, _, _, b, algo in runs:
+        values = rates[label]
+        ratios = sorted(x / y for x, y in zip(values, rates[f"{clean(algo)}, batch {b}"]))
         print(f"| {label} | {statistics.median(values):.0f} ({min(values):.0f}-{max(values):.0f}) | "
               f"{statistics.median(ratios):.2f}x ({ratios[0]:.2f}-{ratios[-1]:.2f}) |")
 
