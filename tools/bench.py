@@ -141,10 +141,9 @@ def compare_with_cleanrl():
     round."""
     k, clean = max(A.ks), "CleanRL {}_continuous_action.py".format
     cleanrls = sorted({CLEANRL_FILE[f] for f in A.files})
-    runs = [(f"{clean(algo)}, batch {b}", cleanrl_command(b, algo), 1, 2 * A.steps, b, algo) for b in A.batches
-            for algo in cleanrls]
-    runs += [(f"{f}.py, batch {b}", kit_command(b, 1, f), 1, 2 * A.steps, b, CLEANRL_FILE[f])
-             for b in A.batches for f in A.files]
+    runs = [run for b in A.batches for run in [  # at each batch CleanRL's files, then the kit's, in turn
+        *[(f"{clean(algo)}, batch {b}", cleanrl_command(b, algo), 1, 2 * A.steps, b, algo) for algo in cleanrls],
+        *[(f"{f}.py, batch {b}", kit_command(b, 1, f), 1, 2 * A.steps, b, CLEANRL_FILE[f]) for f in A.files]]]
     b = A.batches[0]
     runs += [(f"{f}.py --num-seeds {k}, batch {b}", kit_command(b, k, f), k, max(2 * A.steps // k, 100), b,
               CLEANRL_FILE[f]) for f in A.files] * (k > 1)
