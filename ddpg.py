@@ -410,8 +410,8 @@ def parse_args(argv=None):
         if not (above and below):
             fail(f"--{f.name.replace('_', '-')} must be in {domain}, got {value!r}")  # (nan lies in none)
     for bad, message in [  # the flags cannot work together when ...
-        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device), f"--device must be auto, cpu, cuda or cuda:N, got "
-                                                                 f"{a.device!r}"),
+        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device),
+         f"--device must be auto, cpu, cuda or cuda:N, got {a.device!r}"),
         (a.device[:4] == "cuda" and not torch.cuda.is_available(), f"--device {a.device} but CUDA is not available"),
         ("/" in a.run_name or a.run_name in (".", ".."), f"--run-name must be a folder name, without /: {a.run_name}"),
         (a.eval_only != bool(a.checkpoint) or a.eval_only and (a.resume or a.num_seeds > 1), "--eval-only "
@@ -475,7 +475,8 @@ def run_folders(args, seeds, device, step):
         if not there.is_dir() or not os.access(there, os.W_OK):
             fail(f"cannot make the run folder {folder}: {there} is " + ("not writable" if there.is_dir() else "a file"))
     for folder in (f for f in run.folders if not f.is_dir()):  # every folder held before any is written
-        folder.mkdir(parents=True), hold(folder)
+        folder.mkdir(parents=True)
+        hold(folder)
     for folder, seed in zip(run.folders, seeds):
         config, old = run_config(args, device, seed), json.loads((folder / "config.json").read_text()) if step else {}
         rows = [row for row in (folder / "metrics.csv").read_text().splitlines(True)[1:] if row.endswith("\n") and len(
@@ -583,8 +584,9 @@ def save(run, step, updates, agent, buffer, rngs, envs, episode_ended):
     """Each seed's checkpoint, its model.pt: networks, targets, Adam's state, random streams, update count, step, the
     run's flags and its replay buffer's filled rows; every seed's written aside and synced before any is renamed."""
     def part(state, k):  # seed k's part of a state (nested dicts of tensors); a 0-dim tensor (Adam's step) whole
-        return {key: part(v, k) for key, v in state.items()} if isinstance(state, dict) else (
-            state.detach()[k] if state.dim() else state).cpu().clone()
+        if isinstance(state, dict):
+            return {key: part(v, k) for key, v in state.items()}
+        return (state.detach()[k] if state.dim() else state).cpu().clone()
     temps = []
     for k, (folder, seed) in enumerate(zip(run.folders, run.seeds)):
         state = {"algo": ALGO, "env": run.args.env, "hidden_size": run.args.hidden_size, "seed": seed,
@@ -604,8 +606,9 @@ def save(run, step, updates, agent, buffer, rngs, envs, episode_ended):
 def restore(args, seeds, agent, buffer, rngs, envs):
     """Each seed's networks, Adam's state, random streams and replay buffer from its checkpoint; its step, updates."""
     def stacked(parts):  # a group's state from its seeds' parts
-        return {key: stacked([p[key] for p in parts]) for key in parts[0]} if isinstance(parts[0], dict) else (
-            torch.stack(parts) if parts[0].dim() else parts[0])
+        if isinstance(parts[0], dict):
+            return {key: stacked([p[key] for p in parts]) for key in parts[0]}
+        return torch.stack(parts) if parts[0].dim() else parts[0]
     paths = [Path(args.resume.replace("{seed}", str(seed))) for seed in seeds]
     loaded = [load_checkpoint(path, algo=ALGO, env=args.env, hidden_size=args.hidden_size, obs_dim=buffer.obs_dim,
                               act_dim=buffer.act_dim, seed=seed) for path, seed in zip(paths, seeds)]

@@ -224,6 +224,7 @@ def profile_row(m, flags, batch_size, k):
             f"{ms(lambda: (store(), buffer.sample(batch_size, rngs))):.3f}", f"{update:.3f}",
             f"{shares['matmul']:.0%}", f"{shares['Adam']:.0%}", f"{1 - sum(shares.values()):.0%}"]
 
+
 def flush_ab(on, out):
     """td3.py, batch 100, one seed: the step rate of its second --steps after the burn-in (when Adam's moments of
     dead units have had time to decay), with denormals flushed (as the files do) or not."""
@@ -317,14 +318,7 @@ def per_seed_streams(med):
             torch.randn(k, 3, generator=shared)
             torch.randn(k, 100, 3, generator=shared)
 
-        times = []
-        for f in (per_seed, one_stream):
-            for _ in range(50):
-                f()
-            t = time.perf_counter()
-            for _ in range(500):
-                f()
-            times.append((time.perf_counter() - t) / 500)
+        times = [ms(f, 500) / 1e3 for f in (per_seed, one_stream)]
         step = k / med["td3.py", A.batches[0], k]
         line.append(f"K={k} {1e6 * times[0]:.0f} us ({1e6 * (times[0] - times[1]):+.0f} us against one stream, "
                     f"{100 * times[0] / step:.1f} % of td3.py's step)")
