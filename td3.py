@@ -388,8 +388,8 @@ START, HELD = int(time.time()), []  # the start, in default run names; the run f
 
 def parse_args(argv=None):
     """The flags, each in its domain, none that cannot go together: bad input ends here in one line, exit status 1.
-    --resume PATH takes the flags of its checkpoint (with {seed}: --seed's, or the lowest seed's there, which name its
-    group); a flag given beside it may differ from the checkpoint's only if it is CHANGEABLE."""
+    --resume PATH takes its checkpoint's flags (with {seed}: its group's, from any seed's checkpoint); a flag given
+    beside it may differ from the checkpoint's only if it is CHANGEABLE."""
     parser = argparse.ArgumentParser(prog=Path(__file__).name, description=__doc__.split("\n\n")[0])
     parser.error = lambda message: fail(f"{message} (usage: {parser.prog} [flags]; see --help)")  # one line
     for f in dataclasses.fields(Args):
@@ -399,15 +399,12 @@ def parse_args(argv=None):
                             default=argparse.SUPPRESS, help=f"{f.metadata['help']}{domain} (default: {f.default})")
     given, saved, step, algo = vars(parser.parse_args(argv)), {}, None, ALGO
     if given.get("resume"):
-        path, seed = given["resume"], given.get("seed")
-        if "{seed}" in path and seed is None:  # the group of the lowest seed whose checkpoint is there
-            pattern = re.escape(path).replace(re.escape("{seed}"), r"(\d+)")
-            matches = (re.fullmatch(pattern, p) for p in glob.glob(path.replace("{seed}", "*")))
-            seed = min((int(m[1]) for m in matches if m), default="{seed}")
-        ckpt = load_checkpoint(path.replace("{seed}", str(seed)))
+        path = given["resume"].replace("{seed}", str(given.get("seed", "{seed}")))  # (no --seed: any of the group)
+        ckpt = load_checkpoint(min(glob.glob(glob.escape(path).replace("{seed}", "*")), default=path))
         step, algo = ckpt.get("step"), ckpt.get("algo")
         saved = {k: v for k, v in ckpt.get("args", {}).items() if k in Args.__dataclass_fields__}
-        saved = {**saved, "stop_after_step": 0, **({} if "{seed}" in path else {"seed": ckpt["seed"], "num_seeds": 1})}
+        one = {} if "{seed}" in given["resume"] else {"seed": ckpt["seed"], "num_seeds": 1}  # (else the group's)
+        saved = {**saved, "stop_after_step": 0, **one}
     for key in sorted(k for k in set(given) & set(saved) - CHANGEABLE if given[k] != saved[k]):
         fail(f"--{key.replace('_', '-')} {given[key]!r} is not its checkpoint's {saved[key]!r}: a resume keeps the "
              "run's flags, but for --" + ", --".join(sorted(k.replace("_", "-") for k in CHANGEABLE)))
@@ -420,26 +417,19 @@ def parse_args(argv=None):
         if not (above and below):
             fail(f"--{f.name.replace('_', '-')} must be in {domain}, got {value!r}")  # (nan lies in none)
     for bad, message in [  # the flags cannot work together when ...
-        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device),
-         f"--device must be auto, cpu, cuda or cuda:N, got {a.device!r}"),
+        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", a.device), f"--device is auto, cpu or cuda[:N], not {a.device!r}"),
         (a.device[:4] == "cuda" and not torch.cuda.is_available(), f"--device {a.device} but CUDA is not available"),
         ("/" in a.run_name or a.run_name in (".", ".."), f"--run-name must be a folder name, without /: {a.run_name}"),
         (a.eval_only != bool(a.checkpoint) or a.eval_only and (a.resume or a.num_seeds > 1), "--eval-only "
          "evaluates one --checkpoint PATH, read by it alone: no --resume (which continues a run), no --num-seeds"),
         (a.num_seeds > 1 and "{seed}" not in (a.resume or "{seed}"), "--resume of several seeds needs {seed} in it"),
         (algo != ALGO, f"checkpoint {a.resume} is for algo {algo!r}, this run has {ALGO!r}"),
-        (step is not None and a.total_timesteps < step, f"--total-timesteps ({a.total_timesteps}) is below the "
-                                                        f"checkpoint's step ({step})"),
-        (step is not None and 0 < a.stop_after_step <= step, f"--stop-after-step ({a.stop_after_step}) is not after "
-                                                             f"the checkpoint's step ({step})"),
-        *[(wanted and not importlib.util.find_spec(package), f"--{name} needs the {package} package: pip install "
-           f"{package}") for wanted, name, package in ((a.tensorboard, "tensorboard", "tensorboard"),
-                                                       (a.track, "track", "wandb"))]]:
+        (step is not None and (a.stop_after_step or a.total_timesteps) <= step, f"the checkpoint is at step {step}: "
+         f"--total-timesteps ({a.total_timesteps}) and --stop-after-step ({a.stop_after_step}) must end past it"),
+        (a.tensorboard and not importlib.util.find_spec("tensorboard"), "--tensorboard needs: pip install tensorboard"),
+        (a.track and not importlib.util.find_spec("wandb"), "--track needs wandb: pip install wandb")]:
         if bad:
             fail(message)
-    if a.total_timesteps == step:
-        print(f"{a.resume}: the run is complete at step {step}, its --total-timesteps (a larger one extends it)")
-        raise SystemExit(0)
     return a
 
 
@@ -476,17 +466,20 @@ def run_folders(args, seeds, device, step):
     cut back to its step), its mirrors opened; until the block ends, SIGINT or SIGTERM sets run.signal."""
     run = types.SimpleNamespace(args=args, seeds=seeds, folders=run_dirs(args, seeds), signal=None, step=step or None,
                                 started=time.time(), since=time.time(), since_step=step, last=[{} for _ in seeds])
-    for folder, there in ((f, next(p for p in (f, *f.parents) if p.exists())) for f in run.folders):
-        if folder.is_dir():  # (one that another process writes: refused, naming it)
-            hold(folder)
-        if not args.resume and any((folder / name).exists() for name in ("config.json", "metrics.csv")):
+    import fcntl
+    for folder in sorted(run.folders, key=lambda f: not f.is_dir()):  # those there held first, then the new made
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            HELD.append(open(folder / ".lock", "a+"))
+            fcntl.flock(HELD[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)  # one writer a folder; the OS lets go at the end
+        except BlockingIOError:
+            fail(f"{folder} is in use by process {(folder / '.lock').read_text().strip()}: one writer a run folder")
+        except OSError as error:
+            fail(f"cannot make the run folder {folder}: {error.strerror}")
+        HELD[-1].truncate(0), HELD[-1].write(f"{os.getpid()} {os.uname().nodename}\n"), HELD[-1].flush()
+        if not args.resume and (folder / "metrics.csv").exists():
             fail(f"{folder} already holds a run: pass a new --run-name" + f", or --resume {folder / 'model.pt'}"
                  * (folder / "model.pt").exists())
-        if not there.is_dir() or not os.access(there, os.W_OK):
-            fail(f"cannot make the run folder {folder}: {there} is " + ("not writable" if there.is_dir() else "a file"))
-    for folder in (f for f in run.folders if not f.is_dir()):  # every folder held before any is written
-        folder.mkdir(parents=True)
-        hold(folder)
     for folder, seed in zip(run.folders, seeds):
         config, old = run_config(args, device, seed), json.loads((folder / "config.json").read_text()) if step else {}
         rows = [row for row in (folder / "metrics.csv").read_text().splitlines(True)[1:] if row.endswith("\n") and len(
@@ -509,11 +502,9 @@ def run_folders(args, seeds, device, step):
         closers += [tracker.finish for tracker in tracked]
 
     def catch(signum, frame):  # the step finishes, is saved, and the run ends; a second Ctrl-C quits at once
-        if run.signal is None:
-            run.signal = signal.Signals(signum).name
-            print(f"\n{run.signal}: finishing this step, then saving and exiting (again to quit at once)", flush=True)
-        elif signum == signal.SIGINT:  # (a repeated SIGTERM does not: a scheduler may send it to process and group)
-            raise KeyboardInterrupt
+        run.signal = run.signal or signal.Signals(signum).name
+        print(f"\n{run.signal}: finishing this step, then saving and exiting (again to quit at once)", flush=True)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     closers += [functools.partial(signal.signal, s, signal.signal(s, catch)) for s in (signal.SIGINT, signal.SIGTERM)]
     try:
         yield run
@@ -522,17 +513,6 @@ def run_folders(args, seeds, device, step):
             close()
         while HELD:
             HELD.pop().close()
-
-
-def hold(folder):
-    """This process's flock on the folder's .lock, the file naming the process; one line naming another holder."""
-    import fcntl
-    HELD.append(open(folder / ".lock", "a+"))
-    try:
-        fcntl.flock(HELD[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        fail(f"{folder} is in use by process {(folder / '.lock').read_text().strip()}: one writer a run folder")
-    HELD[-1].truncate(0), HELD[-1].write(f"{os.getpid()} {os.uname().nodename}\n"), HELD[-1].flush()
 
 
 def write(path, data, run, step=0, rename=True):
@@ -545,10 +525,9 @@ def write(path, data, run, step=0, rename=True):
             f.flush(), os.fsync(f.fileno())
         return os.replace(tmp, path) if rename else tmp
     except (OSError, RuntimeError) as error:  # (torch.save reports a failed write as a RuntimeError naming no disk)
-        size = tmp.stat().st_size if tmp.exists() else 0
+        full = shutil.disk_usage(tmp.parent).free <= (tmp.stat().st_size if tmp.exists() else 0) + 2**20
         for other in (folder / f"{path.name}.tmp" for folder in run.folders):  # (a group's all: none was renamed)
             other.unlink(missing_ok=True)
-        full = shutil.disk_usage(next(p for p in tmp.parents if p.exists())).free <= size + 2**20
         fail(f"cannot write {path} ({'the disk is full' if full else getattr(error, 'strerror', None) or error}) at "
              f"step {step}: the run stops; {kept(run)}")
 
@@ -614,7 +593,8 @@ def save(run, step, updates, agent, buffer, rngs, envs, episode_ended):
 
 
 def restore(args, seeds, agent, buffer, rngs, envs):
-    """Each seed's networks, Adam's state, random streams and replay buffer from its checkpoint; its step, updates."""
+    """Each seed's networks, Adam's state, random streams and replay buffer from its checkpoint; its step, updates.
+    (A checkpoint that fell mid-episode resumes at a new episode: exact from an episode's end.)"""
     def stacked(parts):  # a group's state from its seeds' parts
         if isinstance(parts[0], dict):
             return {key: stacked([p[key] for p in parts]) for key in parts[0]}
@@ -622,14 +602,13 @@ def restore(args, seeds, agent, buffer, rngs, envs):
     paths = [Path(args.resume.replace("{seed}", str(seed))) for seed in seeds]
     loaded = [load_checkpoint(path, algo=ALGO, env=args.env, hidden_size=args.hidden_size, obs_dim=buffer.obs_dim,
                               act_dim=buffer.act_dim, seed=seed) for path, seed in zip(paths, seeds)]
-    step = loaded[0]["step"]
     for bad, message in [
-        (any(c["step"] != step for c in loaded), "the checkpoints are at different steps (" + ", ".join(
+        (len({c["step"] for c in loaded}) > 1, "its seeds' checkpoints are at different steps (" + ", ".join(
             f"seed {s}: {c['step']}" for s, c in zip(seeds, loaded)) + "): resume them in groups of one step each"),
-        (any("rows" not in (c.get("buffer") or {}) for c in loaded), f"{args.resume} holds no replay buffer (a "
-         "published policy, or a checkpoint of an older file), so it cannot be resumed; --eval-only reads it")]:
+        (any("rows" not in c.get("buffer", {}) for c in loaded), "it holds no replay buffer (a published policy, or "
+         "a checkpoint of an older file); --eval-only reads it")]:
         if bad:
-            fail(message)
+            fail(f"{args.resume} cannot be resumed: {message}")
     with torch.no_grad():
         for net, (name, t) in ((net, p) for net in NETWORKS for p in getattr(agent, net).named_parameters()):
             t.copy_(torch.stack([c[net][name] for c in loaded]))
@@ -642,10 +621,8 @@ def restore(args, seeds, agent, buffer, rngs, envs):
         rngs[k].set_state(ckpt["rng"]["torch"])
         envs[k].unwrapped.np_random.bit_generator.state = ckpt["rng"]["env"]
         envs[k].action_space.np_random.bit_generator.state = ckpt["rng"]["action_space"]
-    if not all(ckpt["episode_boundary"] for ckpt in loaded):
-        print("the checkpoint fell mid-episode: the resumed run starts a new episode")
-    print(f"resumed {', '.join(str(path.parent) for path in paths)} at step {step}")
-    return step, loaded[0]["updates"]
+    print(f"resumed {', '.join(str(path.parent) for path in paths)} at step {loaded[0]['step']}")
+    return loaded[0]["step"], loaded[0]["updates"]
 
 
 def finish(run, step):

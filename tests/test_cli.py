@@ -414,9 +414,9 @@ OTHER_CASES = [  # case, the flag it is about, flags (callables get tmp_path), w
     ("device-index", "device", ["--device", "cuda:x"], ["--device", "'cuda:x'"]),
     ("run-name-path", "run_name", ["--run-name", "a/b"], ["--run-name", "without /"]),
     ("run-name-dots", "run_name", ["--run-name", ".."], ["--run-name"]),
-    ("output-dir-file", "output_dir", ["--output-dir", write_file], ["a-file", "is a file"]),
+    ("output-dir-file", "output_dir", ["--output-dir", write_file], ["a-file", "Not a directory"]),
     ("output-dir-below-file", "output_dir", ["--output-dir", lambda t: write_file(t) + "/runs"],
-     ["a-file", "is a file"]),
+     ["a-file", "Not a directory"]),
     ("resume-missing", "resume", ["--resume", "/nonexistent/model.pt"], ["/nonexistent/model.pt", "No such file"]),
     ("resume-folder", "resume", ["--resume", lambda t: str(t)], ["cannot read checkpoint", "Is a directory"]),
     ("resume-corrupt", "resume", ["--resume", write_corrupt], ["cannot read checkpoint", "corrupt.pt"]),
@@ -502,7 +502,7 @@ def test_unknown_flags_and_free_text_flags(algo, tmp_path):
 
 @pytest.mark.parametrize("flags, words", [(["--learning-rate", "abc"], ["--learning-rate", "usage:"]),
                                           (["--tau", "-1"], ["--tau", "(0, 1]"]),
-                                          (["--output-dir", "FILE"], ["is a file"]),
+                                          (["--output-dir", "FILE"], ["Not a directory"]),
                                           (["--eval-only", "--checkpoint", "/nonexistent/model.pt"],
                                            ["/nonexistent/model.pt", "No such file"])],
                          ids=["malformed", "domain", "path", "checkpoint"])

@@ -126,10 +126,10 @@ def resume_paths(text):
     return re.findall(r"--resume (\S+)", text)
 
 
-def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path, capsys):
+def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path):
     """Stopped at an episode boundary by --stop-after-step and resumed by --resume PATH alone (the run's flags from
     its checkpoint, but the stop, which is not carried over): the same metrics.csv and final checkpoint (networks,
-    Adam's state, random streams, buffer) as an uninterrupted run, and no word of a mid-episode resume. model.pt holds
+    Adam's state, random streams, buffer) as an uninterrupted run. model.pt holds
     the run's flags and its buffer's filled rows (the rolling checkpoints at 400 and 800 and the stop's at 1000 each
     replacing the last), and the run folder nothing but its files."""
     run(algo, tmp_path, "whole", "--total-timesteps", 1400)
@@ -140,9 +140,7 @@ def test_stop_and_resume_equals_an_uninterrupted_run(algo, tmp_path, capsys):
     assert first["args"]["stop_after_step"] == 1000 and first["args"]["checkpoint_every"] == 400
     assert_run_files(tmp_path / "split")
     assert len(rows(tmp_path / "split" / "metrics.csv")) == 5  # rows at 200, 400, ..., 1000
-    capsys.readouterr()
     resume(algo, tmp_path / "split" / "model.pt")
-    assert "mid-episode" not in capsys.readouterr().out
     assert_same_runs([tmp_path / "split"], [tmp_path / "whole"])
 
 
@@ -523,10 +521,11 @@ def test_resume_refuses_a_checkpoint_of_another_seed(td3, stopped):
     assert "is for seed 1, this run has 2" in refusal(td3, stopped, "--seed", 2)
 
 
-@pytest.mark.parametrize("flags, words", [(["--total-timesteps", 600],
-                                           ["--total-timesteps (600) is below the checkpoint's step", "700"]),
-                                          (["--stop-after-step", 700],
-                                           ["--stop-after-step (700) is not after the checkpoint's step (700)"])],
+BUDGET = "the checkpoint is at step 700: --total-timesteps ({}) and --stop-after-step ({}) must end past it"
+
+
+@pytest.mark.parametrize("flags, words", [(["--total-timesteps", 600], [BUDGET.format(600, 0)]),
+                                          (["--stop-after-step", 700], [BUDGET.format(1000, 700)])],
                          ids=["total-below-the-step", "stop-at-the-step"])
 def test_resume_refuses_a_budget_that_ends_at_or_before_the_checkpoints_step(td3, stopped, flags, words):
     message = refusal(td3, stopped, *flags)
@@ -549,22 +548,20 @@ def test_resume_refuses_a_checkpoint_without_the_buffers_rows_in_one_line(td3, s
     shutil.copytree(stopped.parent, tmp_path / "r")
     torch.save(WITHOUT_ROWS[kind](load_ckpt(stopped)), tmp_path / "r" / "model.pt")
     message = refusal(td3, tmp_path / "r" / "model.pt")
-    assert message == ("td3.py: error: <run>/model.pt holds no replay buffer (a published policy, or a checkpoint of "
-                       "an older file), so it cannot be resumed; --eval-only reads it")
+    assert message == ("td3.py: error: <run>/model.pt cannot be resumed: it holds no replay buffer (a published "
+                       "policy, or a checkpoint of an older file); --eval-only reads it")
     capsys.readouterr()
     td3.main([*map(str, FAST), "--eval-only", "--checkpoint", str(tmp_path / "r" / "model.pt")])
     assert "(step 700, episodes of seed 1)" in capsys.readouterr().out
 
 
-def test_a_mid_episode_resume_says_so_and_starts_a_new_episode(td3, stopped, tmp_path, capsys):
-    """Resumed from step 700 (an episode had run 100 of its 200 steps): the resume says it starts a new episode,
-    and it does: the first episode after the resume runs steps 701-900, so the row at step 800 has no finished
+def test_a_mid_episode_resume_starts_a_new_episode(td3, stopped, tmp_path):
+    """Resumed from step 700 (an episode had run 100 of its 200 steps; the checkpoint records that it fell
+    mid-episode): the first episode after the resume runs steps 701-900, so the row at step 800 has no finished
     episode and the row at 1000 one of 200 steps (had it gone on with the old one, that would end at 800)."""
     assert not torch.load(stopped, weights_only=False)["episode_boundary"]
     shutil.copytree(stopped.parent, tmp_path / "r")
-    capsys.readouterr()
     train(td3, "--total-timesteps", 1000, "--resume", tmp_path / "r" / "model.pt")
-    assert "the checkpoint fell mid-episode: the resumed run starts a new episode" in capsys.readouterr().out
     after = {int(r["step"]): r for r in read_metrics(tmp_path / "r" / "metrics.csv") if int(r["step"]) > 700}
     assert sorted(after) == [800, 1000] and after[800]["train_episodes"] == ""
     assert (after[1000]["train_episodes"], float(after[1000]["train_length"])) == ("1", 200)
@@ -591,18 +588,13 @@ def test_a_wrapped_buffer_resumes_exactly_under_its_own_buffer_size_alone(td3, t
     assert_same_runs([tmp_path / "r"], [tmp_path / "whole"])
 
 
-def test_a_resume_at_its_total_step_says_the_run_is_complete_and_changes_nothing(td3, tmp_path, capsys):
-    """--resume PATH alone of a finished run (its --total-timesteps the checkpoint's step): one line saying the run is
-    complete, exit status 0, not a byte of its folder changed (before: it printed "eval return nan" and rewrote the
-    folder)."""
+def test_a_resume_at_its_total_step_is_refused_in_one_line_and_changes_nothing(td3, tmp_path):
+    """--resume PATH alone of a finished run (its --total-timesteps the checkpoint's step): refused in one line that
+    gives the step and the budget, not a byte of its folder changed (before: it printed "eval return nan" and
+    rewrote the folder)."""
     run(td3, tmp_path, "r", "--total-timesteps", 600)
     path, before = tmp_path / "r" / "model.pt", folder_bytes(tmp_path / "r")
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exit:
-        td3.main(["--resume", str(path)])
-    assert exit.value.code == 0
-    assert capsys.readouterr().out == (f"{path}: the run is complete at step 600, its --total-timesteps (a larger "
-                                       "one extends it)\n")
+    assert refusal(td3, path) == "td3.py: error: " + BUDGET.replace("700", "600").format(600, 0)
     assert folder_bytes(tmp_path / "r") == before
 
 
