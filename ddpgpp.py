@@ -434,9 +434,8 @@ START, HELD = int(time.time()), []  # the start, in default run names; the run f
 
 
 def parse_args(argv=None):
-    """The flags, each in its domain, none that cannot go together: bad input ends here in one line, exit status 1.
-    --resume PATH takes its checkpoint's flags (with {seed}: its group's, from any seed's checkpoint); a flag given
-    beside it may differ from the checkpoint's only if it is CHANGEABLE."""
+    """The flags, each in its domain, none that cannot go together, else one line and exit status 1; --resume PATH
+    takes its checkpoint's flags, and a flag given beside it may differ only if it is CHANGEABLE."""
     parser = argparse.ArgumentParser(prog=Path(__file__).name, description=__doc__.split("\n\n")[0])
     parser.error = lambda message: fail(f"{message} (usage: {parser.prog} [flags]; see --help)")  # one line
     for f in dataclasses.fields(Args):
@@ -444,11 +443,10 @@ def parse_args(argv=None):
         domain = f" (in {f.metadata['domain']})" * bool(f.metadata["domain"])
         parser.add_argument("--" + f.name.replace("_", "-"), *["--env-id"] * (f.name == "env"), **kind,
                             default=argparse.SUPPRESS, help=f"{f.metadata['help']}{domain} (default: {f.default})")
-    given, saved, step, algo = vars(parser.parse_args(argv)), {}, None, ALGO
-    if given.get("resume"):
-        path = given["resume"].replace("{seed}", str(given.get("seed", "{seed}")))  # (no --seed: any of the group)
+    given, saved = vars(parser.parse_args(argv)), {}
+    if given.get("resume"):  # (with {seed} and no --seed: any seed's checkpoint, each holds its group's flags)
+        path = given["resume"].replace("{seed}", str(given.get("seed", "{seed}")))
         ckpt = load_checkpoint(min(glob.glob(glob.escape(path).replace("{seed}", "*")), default=path))
-        step, algo = ckpt.get("step"), ckpt.get("algo")
         saved = {k: v for k, v in ckpt.get("args", {}).items() if k in Args.__dataclass_fields__}
         one = {} if "{seed}" in given["resume"] else {"seed": ckpt["seed"], "num_seeds": 1}  # (else the group's)
         saved = {**saved, "stop_after_step": 0, **one}
@@ -470,9 +468,6 @@ def parse_args(argv=None):
         (a.eval_only != bool(a.checkpoint) or a.eval_only and (a.resume or a.num_seeds > 1), "--eval-only "
          "evaluates one --checkpoint PATH, read by it alone: no --resume (which continues a run), no --num-seeds"),
         (a.num_seeds > 1 and "{seed}" not in (a.resume or "{seed}"), "--resume of several seeds needs {seed} in it"),
-        (algo != ALGO, f"checkpoint {a.resume} is for algo {algo!r}, this run has {ALGO!r}"),
-        (step is not None and (a.stop_after_step or a.total_timesteps) <= step, f"the checkpoint is at step {step}: "
-         f"--total-timesteps ({a.total_timesteps}) and --stop-after-step ({a.stop_after_step}) must end past it"),
         (a.tensorboard and not importlib.util.find_spec("tensorboard"), "--tensorboard needs: pip install tensorboard"),
         (a.track and not importlib.util.find_spec("wandb"), "--track needs wandb: pip install wandb")]:
         if bad:
@@ -649,11 +644,14 @@ def restore(args, seeds, agent, buffer, rngs, envs):
     paths = [Path(args.resume.replace("{seed}", str(seed))) for seed in seeds]
     loaded = [load_checkpoint(path, algo=ALGO, env=args.env, hidden_size=args.hidden_size, obs_dim=buffer.obs_dim,
                               act_dim=buffer.act_dim, seed=seed) for path, seed in zip(paths, seeds)]
+    step = loaded[0]["step"]
     for bad, message in [
-        (len({c["step"] for c in loaded}) > 1, "its seeds' checkpoints are at different steps (" + ", ".join(
+        (any(c["step"] != step for c in loaded), "its seeds' checkpoints are at different steps (" + ", ".join(
             f"seed {s}: {c['step']}" for s, c in zip(seeds, loaded)) + "): resume them in groups of one step each"),
         (any("rows" not in c.get("buffer", {}) for c in loaded), "it holds no replay buffer (a published policy, or "
-         "a checkpoint of an older file); --eval-only reads it")]:
+         "a checkpoint of an older file); --eval-only reads it"),
+        ((args.stop_after_step or args.total_timesteps) <= step, f"it is at step {step}, and --total-timesteps "
+         f"({args.total_timesteps}) and --stop-after-step ({args.stop_after_step}) must end past it")]:
         if bad:
             fail(f"{args.resume} cannot be resumed: {message}")
     with torch.no_grad():
@@ -668,8 +666,8 @@ def restore(args, seeds, agent, buffer, rngs, envs):
         rngs[k].set_state(ckpt["rng"]["torch"])
         envs[k].unwrapped.np_random.bit_generator.state = ckpt["rng"]["env"]
         envs[k].action_space.np_random.bit_generator.state = ckpt["rng"]["action_space"]
-    print(f"resumed {', '.join(str(path.parent) for path in paths)} at step {loaded[0]['step']}")
-    return loaded[0]["step"], loaded[0]["updates"]
+    print(f"resumed {', '.join(str(path.parent) for path in paths)} at step {step}")
+    return step, loaded[0]["updates"]
 
 
 def finish(run, step):

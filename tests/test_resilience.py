@@ -521,7 +521,7 @@ def test_resume_refuses_a_checkpoint_of_another_seed(td3, stopped):
     assert "is for seed 1, this run has 2" in refusal(td3, stopped, "--seed", 2)
 
 
-BUDGET = "the checkpoint is at step 700: --total-timesteps ({}) and --stop-after-step ({}) must end past it"
+BUDGET = "it is at step 700, and --total-timesteps ({}) and --stop-after-step ({}) must end past it"
 
 
 @pytest.mark.parametrize("flags, words", [(["--total-timesteps", 600], [BUDGET.format(600, 0)]),
@@ -594,7 +594,8 @@ def test_a_resume_at_its_total_step_is_refused_in_one_line_and_changes_nothing(t
     rewrote the folder)."""
     run(td3, tmp_path, "r", "--total-timesteps", 600)
     path, before = tmp_path / "r" / "model.pt", folder_bytes(tmp_path / "r")
-    assert refusal(td3, path) == "td3.py: error: " + BUDGET.replace("700", "600").format(600, 0)
+    assert refusal(td3, path) == ("td3.py: error: <run>/model.pt cannot be resumed: "
+                                  + BUDGET.replace("700", "600").format(600, 0))
     assert folder_bytes(tmp_path / "r") == before
 
 
