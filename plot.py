@@ -577,15 +577,18 @@ def pairs(title, envs, labels, values, decimals=None):
 
 
 def aggregate(title, envs, labels, values):
-    """The across-envs table of a score: per method with runs on every env of the table set, the IQM of its
-    runs' scores over the envs, each divided by TD3's mean on its env, with a stratified-bootstrap interval."""
+    """The across-envs table of a score: per method with runs on every env of the table set where TD3 has a
+    positive mean (the others named), the IQM of its runs' scores over those envs, each divided by TD3's mean on
+    its env, with a stratified-bootstrap interval."""
     if len(envs) < 2:
         return []
     title = f"{title}: across envs"
     lacking = [env for env in envs if not len(values.get((env, "td3"), [])) or np.mean(values[env, "td3"]) <= 0]
-    if lacking:
-        return [f"## {title}", "", f"No aggregate: TD3, the normaliser, has no finished runs or a mean not above 0 "
-                f"on {', '.join(lacking)}.", ""]
+    without = (f" Left out: {', '.join(lacking)}, where TD3, the normaliser, has no finished run or a mean not "
+               "above 0." if lacking else "")
+    envs = {env: steps for env, steps in envs.items() if env not in lacking}
+    if len(envs) < 2:
+        return [f"## {title}", "", f"No aggregate: fewer than two envs.{without}", ""]
     reference = {env: np.mean(values[env, "td3"]) for env in envs}
     rows, left_out = [], []
     for label in labels:
@@ -600,7 +603,7 @@ def aggregate(title, envs, labels, values):
             "end, as rliable) of all the method's runs, each run's score divided by TD3's mean on its env at this "
             "budget, so that TD3's mean is 1 on each env; its 95 % stratified-bootstrap interval (the runs resampled "
             "within each env independently, TD3's means held fixed). Only the methods with runs on every env"
-            + (f"; left out: {', '.join(left_out)}." if left_out else "."))
+            + (f"; left out: {', '.join(left_out)}." if left_out else ".") + without)
     return section(title, text, ["method", "IQM of score / TD3's mean", "runs"], rows)
 
 

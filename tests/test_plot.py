@@ -11,6 +11,7 @@ import math
 import os
 import re
 import shlex
+import shutil
 import sys
 from pathlib import Path
 
@@ -593,6 +594,26 @@ def test_ranked_page(ranked, tmp_path):
         point, low, high = map(float, re.findall(r"[\d.]+", aggregate[f"| {label}"]))
         assert point == iqm and low <= iqm <= high
     assert "TD3's mean is 1 on each env" in md and "stratified" in md and "percentile" in md
+
+
+@needs_scipy
+def test_the_aggregate_leaves_out_the_envs_without_td3_and_names_them(ranked, tmp_path):
+    """A third env where only ddpg has run (TD3, the normaliser, none): the aggregate is over the other two, as
+    without it, and its text names the env left out; with TD3 on one env alone, no aggregate, and why."""
+    plot("--runs", ranked, "--out", tmp_path / "before", block=("matplotlib",))
+    write_run(ranked, "r__Ant-v4__ddpg__s1", "ddpg", 1, rows(5, [(5, 1), (5, 1)]), exp="r", env="Ant-v4",
+              flags=flags_of("ddpg"))
+    plot("--runs", ranked, "--out", tmp_path / "after", block=("matplotlib",))
+    title = "## Final evaluation return: across envs"
+    before, after = ((tmp_path / d / "r.md").read_text() for d in ("before", "after"))
+    assert sections(after)[title] == sections(before)[title] and len(sections(after)[title]) == 2
+    assert ("Left out: Ant-v4, where TD3, the normaliser, has no finished run or a mean not above 0."
+            in after.split(title)[1].split("## ")[0])
+    for run in ranked.glob("r__Walker2d-v4__td3__s*"):
+        shutil.rmtree(run)
+    plot("--runs", ranked, "--out", tmp_path / "one", block=("matplotlib",))
+    assert ("No aggregate: fewer than two envs. Left out: Walker2d-v4, Ant-v4, where TD3"
+            in (tmp_path / "one" / "r.md").read_text())
 
 
 @needs_scipy
