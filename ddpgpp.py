@@ -654,11 +654,10 @@ def restore(args, seeds, agent, buffer, rngs, envs):
          f"({args.total_timesteps}) and --stop-after-step ({args.stop_after_step}) must end past it")]:
         if bad:
             fail(f"{args.resume} cannot be resumed: {message}")
-    with torch.no_grad():
-        for net, (name, t) in ((net, p) for net in NETWORKS for p in getattr(agent, net).named_parameters()):
-            t.copy_(torch.stack([c[net][name] for c in loaded]))
-        for k, ckpt in enumerate(loaded):
-            buffer.data[k, :len(ckpt["buffer"]["rows"])] = ckpt["buffer"]["rows"].to(buffer.data.device)
+    for net in NETWORKS:  # (strict=False: the actor's low, high and scale are not in a checkpoint)
+        getattr(agent, net).load_state_dict(stacked([c[net] for c in loaded]), strict=False)
+    for k, ckpt in enumerate(loaded):
+        buffer.data[k, :len(ckpt["buffer"]["rows"])] = ckpt["buffer"]["rows"].to(buffer.data.device)
     buffer.added = loaded[0]["buffer"]["added"]
     for name, opt in ((name, getattr(agent, name)) for name in OPTIMIZERS):
         opt.load_state_dict({**opt.state_dict(), "state": stacked([c[name] for c in loaded])})
@@ -719,9 +718,7 @@ def evaluate_checkpoint(args, agent, eval_envs):
     ckpt = load_checkpoint(args.checkpoint, algo=ALGO, env=args.env, hidden_size=args.hidden_size,
                            obs_dim=agent.actor.weights[0].shape[1], act_dim=len(agent.actor.low))
     seeds = [args.seed if args.seed_given else ckpt["seed"]]
-    with torch.no_grad():
-        for name, t in agent.actor.named_parameters():
-            t[0] = ckpt["actor"][name]
+    agent.actor.load_state_dict({name: t[None] for name, t in ckpt["actor"].items()}, strict=False)  # seed axis
     [(mean, std, success)] = evaluate(agent.actor, eval_envs, seeds, args.eval_episodes)
     print(f"eval return {mean:.2f} +- {std:.2f} over {args.eval_episodes} episodes" + f", success rate {success:.2f}"
           * (not math.isnan(success)) + f" (step {ckpt['step']}, episodes of seed {seeds[0]})")
