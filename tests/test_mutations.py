@@ -202,6 +202,9 @@ MUTATIONS = {  # name: (file, original text, broken text, the tests that must ca
     "td3-resume-without-the-buffer-count": (
         "td3.py", 'buffer.added = loaded[0]["buffer"]["added"]', "buffer.added = 0",
         [GROUP_SIZE]),
+    "td3-group-resume-at-the-default-seed": (
+        "td3.py", 'str(given.get("seed", "{seed}"))', 'str(given.get("seed", 1))',
+        [RES + "test_the_printed_resume_alone_continues_the_run_as_unbroken[sigterm-group-named]"]),
     "td3-no-lock": (
         "td3.py", "fcntl.flock(HELD[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)", "HELD[-1].seek(0)",
         [RES + "test_a_run_folder_has_one_writer_at_a_time", HELD_ELSEWHERE + "[new]", HELD_ELSEWHERE + "[resume]"]),

@@ -236,8 +236,8 @@ def test_a_repeated_sigterm_still_stops_cleanly(td3, tmp_path, monkeypatch):
 # --stop-after-step, then the one --resume PATH its output names, alone, against the same run unbroken; a run alone,
 # a group of 3 in one process named by default (the name holds {seed}) and one whose --run-name has no {seed} (its
 # folders get __s<seed>)
-LAYOUTS = {"alone": ["--run-name", "r"], "group": ["--num-seeds", 3],
-           "group-named": ["--num-seeds", 3, "--run-name", "r"]}
+LAYOUTS = {"alone": ["--run-name", "r"], "group": ["--num-seeds", 3],  # (a group from seed 4: found by its path)
+           "group-named": ["--seed", 4, "--num-seeds", 3, "--run-name", "r"]}
 STOPS = {"sigterm": [], "stop-after-step": ["--stop-after-step", 400]}
 
 
