@@ -603,8 +603,9 @@ def restore(args, seeds, agent, buffer, rngs, envs):
             f"seed {s}: {c['step']}" for s, c in zip(seeds, loaded)) + "): resume them in groups of one step each"),
         (any("rows" not in c.get("buffer", {}) for c in loaded), "it holds no replay buffer (a published policy, or "
          "a checkpoint of an older file); --eval-only reads it"),
-        ((args.stop_after_step or args.total_timesteps) <= step, f"it is at step {step}, and --total-timesteps "
-         f"({args.total_timesteps}) and --stop-after-step ({args.stop_after_step}) must end past it")]:
+        ((args.stop_after_step or args.total_timesteps) <= step, f"it is at step {step}; --total-timesteps "
+         f"({args.total_timesteps}) and --stop-after-step ({args.stop_after_step}, 0: none) must lie past it (a "
+         "larger --total-timesteps extends a finished run)")]:
         if bad:
             fail(f"{args.resume} cannot be resumed: {message}")
     for net in NETWORKS:  # (strict=False: the actor's low, high and scale are not in a checkpoint)

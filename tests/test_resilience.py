@@ -521,7 +521,8 @@ def test_resume_refuses_a_checkpoint_of_another_seed(td3, stopped):
     assert "is for seed 1, this run has 2" in refusal(td3, stopped, "--seed", 2)
 
 
-BUDGET = "it is at step 700, and --total-timesteps ({}) and --stop-after-step ({}) must end past it"
+BUDGET = ("it is at step 700; --total-timesteps ({}) and --stop-after-step ({}, 0: none) must lie past it (a larger "
+          "--total-timesteps extends a finished run)")
 
 
 @pytest.mark.parametrize("flags, words", [(["--total-timesteps", 600], [BUDGET.format(600, 0)]),
