@@ -500,17 +500,20 @@ def run_folders(args, seeds, device, step):
             HELD.pop().close()
 
 
-def write(path, data, run, step=0, rename=True):
-    """data (bytes, or a function writing to a file) into path.tmp, synced, then renamed over path (unless not rename),
-    so that a kill leaves the old file whole; a failed write stops the run in one line saying what, why and where."""
+def write(path, data, run, step=0, rename=True, append=False):
+    """data (bytes, or a function writing to a file; with append, after path's bytes) into path.tmp, synced, then
+    renamed over path (unless not rename), so that a kill leaves the old file whole; a failed write stops the run in
+    one line saying what, why and where."""
     tmp = Path(f"{path}.tmp")
     try:
+        data = path.read_bytes() + data if append else data
         with open(tmp, "wb") as f:
             data(f) if callable(data) else f.write(data)
             f.flush(), os.fsync(f.fileno())
         return os.replace(tmp, path) if rename else tmp
     except (OSError, RuntimeError) as error:  # (torch.save reports a failed write as a RuntimeError naming no disk)
-        full = shutil.disk_usage(tmp.parent).free <= (tmp.stat().st_size if tmp.exists() else 0) + 2**20
+        size, there = tmp.stat().st_size if tmp.exists() else 0, next(p for p in tmp.parents if p.exists())
+        full = shutil.disk_usage(there).free <= size + 2**20  # (there: the folder itself may be gone)
         for other in (folder / f"{path.name}.tmp" for folder in run.folders):  # (a group's all: none was renamed)
             other.unlink(missing_ok=True)
         fail(f"cannot write {path} ({'the disk is full' if full else getattr(error, 'strerror', None) or error}) at "
@@ -540,7 +543,7 @@ def log(run, step, episodes, sums, counts, evaluation):
                **dict(zip(("eval_return", "eval_std", "eval_success"), evaluation[k] if evaluation else []))}
         text = ",".join("" if row.get(c) is None or math.isnan(row[c]) else str(row[c]) if isinstance(row[c], int)
                         else f"{row[c]:.6g}" for c in COLUMNS) + "\n"
-        write(folder / "metrics.csv", (folder / "metrics.csv").read_bytes() + text.encode(), run, step)
+        write(folder / "metrics.csv", text.encode(), run, step, append=True)
         for mirror in run.mirrors:
             mirror(k, {key: v for key, v in row.items() if math.isfinite(v)}, step)
         run.last[k].update({key: row[key] for key in ("train_return", "eval_return") if key in row})

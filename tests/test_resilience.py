@@ -222,6 +222,23 @@ def sigterm_at_the_first_evaluation(monkeypatch, module, times=1):
     monkeypatch.setattr(module, "evaluate", evaluate)
 
 
+def test_a_run_whose_folder_is_removed_stops_in_one_line_saying_why(td3, tmp_path, monkeypatch):
+    """The run folder removed under a running run (after its first evaluation, before that row is written): the
+    next write fails, and the run stops with one line naming the file and the OS's reason, not a traceback."""
+    real_evaluate = td3.evaluate
+
+    def evaluate(*args):
+        shutil.rmtree(tmp_path / "r")
+        return real_evaluate(*args)
+    monkeypatch.setattr(td3, "evaluate", evaluate)
+    with pytest.raises(SystemExit) as stop:
+        run(td3, tmp_path, "r", "--total-timesteps", 600)
+    message = stop.value.code
+    assert isinstance(message, str) and "\n" not in message
+    assert message.startswith(f"td3.py: error: cannot write {tmp_path / 'r' / 'metrics.csv'} (No such file or "
+                              "directory) at step 400: the run stops; it has no checkpoint yet"), message
+
+
 def test_a_repeated_sigterm_still_stops_cleanly(td3, tmp_path, monkeypatch):
     """SIGTERM twice (a scheduler's signal to the process and to its group): the same clean stop, with its
     final rows and checkpoint."""
