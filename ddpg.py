@@ -101,10 +101,10 @@ class Actor(nn.Module):
     def __init__(self, obs_dim, act_dim, hidden, low, high, rngs):
         super().__init__()
         self.weights, self.biases = stacked_layers([obs_dim, hidden, hidden, act_dim], rngs)
-        device = rngs[0].device
-        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32, device=device))
-        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32, device=device))
-        self.register_buffer("scale", (self.high - self.low) / 2)
+        low, high = (torch.as_tensor(b, dtype=torch.float32, device=rngs[0].device) for b in (low, high))
+        self.register_buffer("low", low, persistent=False)  # the env's bounds: not in a checkpoint
+        self.register_buffer("high", high, persistent=False)
+        self.register_buffer("scale", (high - low) / 2, persistent=False)
 
     def forward(self, obs):
         return self.low + (torch.tanh(mlp(self.weights, self.biases, obs)) + 1) * self.scale
@@ -601,8 +601,8 @@ def restore(args, seeds, agent, buffer, rngs, envs):
          "larger --total-timesteps extends a finished run)")]:
         if bad:
             fail(f"{args.resume} cannot be resumed: {message}")
-    for net in NETWORKS:  # (strict=False: the actor's low, high and scale are not in a checkpoint)
-        getattr(agent, net).load_state_dict(stacked([c[net] for c in loaded]), strict=False)
+    for net in NETWORKS:
+        getattr(agent, net).load_state_dict(stacked([c[net] for c in loaded]))
     for k, ckpt in enumerate(loaded):
         buffer.data[k, :len(ckpt["buffer"]["rows"])] = ckpt["buffer"]["rows"].to(buffer.data.device)
     buffer.added = loaded[0]["buffer"]["added"]
@@ -665,7 +665,7 @@ def evaluate_checkpoint(args, agent, eval_envs):
     ckpt = load_checkpoint(args.checkpoint, algo=ALGO, env=args.env, hidden_size=args.hidden_size,
                            obs_dim=agent.actor.weights[0].shape[1], act_dim=len(agent.actor.low))
     seeds = [args.seed if args.seed_given else ckpt["seed"]]
-    agent.actor.load_state_dict({name: t[None] for name, t in ckpt["actor"].items()}, strict=False)  # seed axis
+    agent.actor.load_state_dict({name: t[None] for name, t in ckpt["actor"].items()})  # (with the seed axis)
     [(mean, std, success)] = evaluate(agent.actor, eval_envs, seeds, args.eval_episodes)
     print(f"eval return {mean:.2f} +- {std:.2f} over {args.eval_episodes} episodes" + f", success rate {success:.2f}"
           * (not math.isnan(success)) + f" (step {ckpt['step']}, episodes of seed {seeds[0]})")
