@@ -387,17 +387,19 @@ def parse_args(argv=None):
         parser.add_argument("--" + f.name.replace("_", "-"), *["--env-id"] * (f.name == "env"), **kind,
                             default=argparse.SUPPRESS, help=f"{f.metadata['help']}{domain} (default: {f.default})")
     given, saved = vars(parser.parse_args(argv)), {}
-    if given.get("resume"):  # (with {seed} and no --seed: any seed's checkpoint, each holds its group's flags)
-        path = given["resume"].replace("{seed}", str(given.get("seed", "{seed}")))
+    path = given.get("resume") or given.get("eval_only") and given.get("checkpoint")  # its flags: the defaults
+    if path:  # (with {seed} and no --seed: any seed's checkpoint, each holds its group's flags)
+        path = path.replace("{seed}", str(given.get("seed", "{seed}")))
         ckpt = load_checkpoint(min(glob.glob(glob.escape(path).replace("{seed}", "*")), default=path))
-        saved = {k: v for k, v in ckpt.get("args", {}).items() if k in Args.__dataclass_fields__}
-        one = {} if "{seed}" in given["resume"] else {"seed": ckpt["seed"], "num_seeds": 1}  # (else the group's)
+        keep = Args.__dataclass_fields__ if given.get("resume") else ("env", "hidden_size")  # (--eval-only's)
+        saved = {k: v for k, v in ckpt.get("args", {}).items() if k in keep}
+        one = {} if "{seed}" in given.get("resume", "") else {"seed": ckpt["seed"], "num_seeds": 1}
         saved = {**saved, "stop_after_step": 0, **one}
     for key in sorted(k for k in set(given) & set(saved) - CHANGEABLE if given[k] != saved[k]):
-        fail(f"--{key.replace('_', '-')} {given[key]!r} is not its checkpoint's {saved[key]!r}: a resume keeps the "
-             "run's flags, but for --" + ", --".join(sorted(k.replace("_", "-") for k in CHANGEABLE)))
+        fail(f"--{key.replace('_', '-')} {given[key]!r} is not its checkpoint's {saved[key]!r}: a checkpoint keeps "
+             "its run's flags; a resume may change --" + ", --".join(sorted(k.replace("_", "-") for k in CHANGEABLE)))
     a = Args(**{**saved, **given})
-    a.seed_given, a.exp_name = "seed" in given, a.exp_name or ALGO  # (seed_given: for --eval-only)
+    a.exp_name = a.exp_name or ALGO
     for f in (f for f in dataclasses.fields(Args) if f.metadata["domain"]):
         value, domain = getattr(a, f.name), f.metadata["domain"]
         lo, hi = (float(getattr(a, e[2:].replace("-", "_")) if e[:2] == "--" else e) for e in domain[1:-1].split(", "))
@@ -588,8 +590,7 @@ def restore(args, seeds, agent, buffer, rngs, envs):
             return {key: stacked([p[key] for p in parts]) for key in parts[0]}
         return torch.stack(parts) if parts[0].dim() else parts[0]
     paths = [Path(args.resume.replace("{seed}", str(seed))) for seed in seeds]
-    loaded = [load_checkpoint(path, algo=ALGO, env=args.env, hidden_size=args.hidden_size, obs_dim=buffer.obs_dim,
-                              act_dim=buffer.act_dim, seed=seed) for path, seed in zip(paths, seeds)]
+    loaded = [load_checkpoint(path, algo=ALGO, env=args.env, seed=seed) for path, seed in zip(paths, seeds)]
     step = loaded[0]["step"]
     for bad, message in [
         (any(c["step"] != step for c in loaded), "its seeds' checkpoints are at different steps (" + ", ".join(
@@ -662,9 +663,7 @@ def run_config(args, device, seed):
 
 def evaluate_checkpoint(args, agent, eval_envs):
     """--eval-only: a checkpoint's deterministic evaluation, its episodes seeded as in its run (or from --seed)."""
-    ckpt = load_checkpoint(args.checkpoint, algo=ALGO, env=args.env, hidden_size=args.hidden_size,
-                           obs_dim=agent.actor.weights[0].shape[1], act_dim=len(agent.actor.low))
-    seeds = [args.seed if args.seed_given else ckpt["seed"]]
+    ckpt, seeds = load_checkpoint(args.checkpoint, algo=ALGO), [args.seed]  # (its seed, unless given: parse_args)
     agent.actor.load_state_dict({name: t[None] for name, t in ckpt["actor"].items()})  # (with the seed axis)
     [(mean, std, success)] = evaluate(agent.actor, eval_envs, seeds, args.eval_episodes)
     print(f"eval return {mean:.2f} +- {std:.2f} over {args.eval_episodes} episodes" + f", success rate {success:.2f}"

@@ -167,6 +167,15 @@ def test_eval_only_reproduces_the_final_eval_return(algo, short_run):
     assert again["eval_return"] == result["eval_return"]
 
 
+def test_eval_only_takes_the_env_network_and_seed_from_its_checkpoint(algo, short_run):
+    """--eval-only --checkpoint PATH alone (no --env, --hidden-size or --seed, each at another default) evaluates
+    the checkpoint's env with its network on its run's episodes: the run's final eval return."""
+    result, run_dir = short_run(algo)
+    again = algo.main(["--threads", "1", "--eval-only", "--checkpoint", str(run_dir / "model.pt"),
+                       "--eval-episodes", str(EPISODES)])
+    assert again["eval_return"] == result["eval_return"]
+
+
 # ---------------------------------------------------------------------------------------------
 # What a run sets and writes besides its files: the training-return columns, torch's process-wide settings,
 # the tensorboard and Weights & Biases mirrors of the rows
@@ -430,7 +439,7 @@ OTHER_CASES = [  # case, the flag it is about, flags (callables get tmp_path), w
      ["/nonexistent/model.pt"]),
     ("checkpoint-corrupt", "checkpoint", ["--eval-only", "--checkpoint", write_corrupt], ["cannot read checkpoint"]),
     ("eval-only-without-checkpoint", "eval_only", ["--eval-only"], ["--eval-only", "--checkpoint"]),
-    ("eval-only-several-seeds", "eval_only", ["--eval-only", "--checkpoint", write_corrupt, "--num-seeds", "2"],
+    ("eval-only-several-seeds", "eval_only", ["--eval-only", "--checkpoint", write_checkpoint, "--num-seeds", "2"],
      ["--eval-only", "--num-seeds"]),
     ("tensorboard-missing", "tensorboard", ["--tensorboard"], ["tensorboard", "pip install"]),
     ("track-missing", "track", ["--track"], ["wandb", "pip install"]),
@@ -593,8 +602,8 @@ def test_checkpoint_of_another_algorithm_is_refused(algo, ddpg, td3, short_run):
 
 
 @pytest.mark.parametrize("flags, words", [(["--env", "MountainCarContinuous-v0"],
-                                           ["env 'Pendulum-v1'", "'MountainCar"]),
-                                          (["--hidden-size", "64"], ["hidden_size 32", "64"])],
+                                           ["--env 'MountainCar", "checkpoint's 'Pendulum-v1'"]),
+                                          (["--hidden-size", "64"], ["--hidden-size 64", "checkpoint's 32"])],
                          ids=["other-env", "other-hidden-size"])
 def test_checkpoint_for_another_env_or_network_is_refused(algo, short_run, flags, words):
     """A checkpoint of another env or hidden size is refused with one line naming the mismatch (both values)."""

@@ -529,7 +529,7 @@ def test_a_flag_beside_resume_that_it_may_not_change_is_refused_naming_the_check
     given = other_value(saved)
     message = refusal(td3, stopped, *flag_words(name, given))
     assert message.startswith(f"td3.py: error: --{name.replace('_', '-')} {given!r} is not its checkpoint's "
-                              f"{saved!r}: a resume keeps the run's flags"), message
+                              f"{saved!r}: a checkpoint keeps its run's flags"), message
     assert "--total-timesteps" in refusal(td3, stopped, *flag_words(name, saved), "--total-timesteps", 600)
 
 
@@ -601,7 +601,7 @@ def test_a_wrapped_buffer_resumes_exactly_under_its_own_buffer_size_alone(td3, t
     path = tmp_path / "r" / "model.pt"
     assert load_ckpt(path)["buffer"]["rows"].shape[0] == 600 and load_ckpt(path)["buffer"]["added"] == 1000
     assert refusal(td3, path, "--buffer-size", 300).startswith(
-        "td3.py: error: --buffer-size 300 is not its checkpoint's 600: a resume keeps the run's flags")
+        "td3.py: error: --buffer-size 300 is not its checkpoint's 600: a checkpoint keeps its run's flags")
     resume(td3, path)
     assert_same_runs([tmp_path / "r"], [tmp_path / "whole"])
 
