@@ -254,10 +254,13 @@ def load_runs(runs_dir):
         argv = config.get("resumes", [config])[-1].get("argv") or []
         label = method(config["algo"], args, argv)
         steps = metrics["step"]
+        pieces = [config, *config.get("resumes", [])]  # where and from what each process of the run came
         runs.append({"name": folder.name, "exp": exp, "env": args["env"], "label": label, "seed": args["seed"],
                      "total": args["total_timesteps"], "metrics": metrics, "cut": False,
                      "finished": reached(metrics, args["total_timesteps"]),
-                     "step": int(steps[-1]) if len(steps) else 0})
+                     "step": int(steps[-1]) if len(steps) else 0, "resumes": len(pieces) - 1,
+                     "commits": config.get("git_commits") or [c for c in [config.get("git_commit")] if c],
+                     "cpus": list(dict.fromkeys(piece["cpu"] for piece in pieces if piece.get("cpu")))})
     # the same flags given in another order on the command line: the same method, the first run's label
     first = {}
     for r in runs:
@@ -525,6 +528,21 @@ def section(title, text, columns, rows):
     return [f"## {title}", "", text, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)] + rows + [""]
 
 
+def natural_name(run):
+    return natural(run["name"])
+
+
+def provenance(runs):
+    """Each run's kit commits, CPU kinds and resumes, as its config.json records them."""
+    text = ("Each run's kit commit (several where a resume ran another; `run.sh publish` reads them from its run.log), "
+            "the kind of CPU of each of its processes (config.json records it since commit e08e78c; for runs "
+            "before it, the page's notes name the machine), and how often it was resumed from a checkpoint (one at "
+            "an episode's end continues exactly; one mid-episode starts a new episode there).")
+    rows = [f"| {r['name']} | {', '.join(c[:7] for c in r['commits']) or 'not recorded'} | "
+            f"{'; '.join(r['cpus']) or 'not recorded'} | {r['resumes']} |" for r in sorted(runs, key=natural_name)]
+    return section("Provenance", text, ["run", "kit commit", "CPU kind", "resumes"], rows)
+
+
 def grid(runs, envs):
     """The runs of one table set (envs: {env: budget}) per (env, label), in seed order: each env's
     runs of at least its budget, cut at it; and the labels that have runs there."""
@@ -717,6 +735,7 @@ def report(exp, runs, runs_dir):
         lines += more
         notes += missing_notes
     lines += ["## Unfinished and missing runs", ""] + ([f"- {note}" for note in notes] or ["none"]) + [""]
+    lines += provenance(runs)
     return "\n".join(lines), notes
 
 

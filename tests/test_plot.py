@@ -125,7 +125,7 @@ def test_tables_and_notes(runs, tmp_path):
     # beta 0.3 and no beta~ or ESS: its only method column
     assert [line for line in lines if line.startswith("## ")] == [
         "## Final evaluation return", "## Training return, last 10 % of steps"] + PROPENSITY_TITLES + [
-        "## Unfinished and missing runs"]
+        "## Unfinished and missing runs", "## Provenance"]
     assert [rows for title, rows in sections(md).items() if title in PROPENSITY_TITLES] == [
         ["| Hopper-v4 | 1000 | 0.600 ± 0.000 (n=1): 0.600 |"], ["| Hopper-v4 | 1000 | 0.300 ± 0.000 (n=1): 0.300 |"],
         ["| Hopper-v4 | 1000 | – |"], ["| Hopper-v4 | 1000 | – |"],
@@ -224,7 +224,7 @@ def test_one_budget_per_env_is_one_table_set(tmp_path):
     assert "| Walker2d-v4 | 2000 | 900.0 ± 0.0 (n=1): 900 | 4753 |" in md
     assert "| Hopper-v4 | 1000 | 300.0 ± 0.0 (n=1): 300 | 2752 |" in md
     assert [line for line in md.splitlines() if line.startswith("## ")] == [
-        "## Final evaluation return", "## Training return, last 10 % of steps", "## Unfinished and missing runs"]
+        "## Final evaluation return", "## Training return, last 10 % of steps", "## Unfinished and missing runs", "## Provenance"]
     assert "†" not in md
 
 
@@ -362,7 +362,7 @@ def test_tables_per_budget(two_budgets, tmp_path):
     assert [line for line in lines if line.startswith("## ")] == [
         "## Final evaluation return, 2000 steps", "## Training return, last 10 % of steps, 2000 steps",
         "## Final evaluation return, 1000 steps", "## Training return, last 10 % of steps, 1000 steps",
-        "## Unfinished and missing runs"]
+        "## Unfinished and missing runs", "## Provenance"]
     headers = [line for line in lines if line.startswith("| env |")]
     assert headers[0] == "| env | steps | td3 | paper (td3) | ddpgpp | paper (ddpgpp) |"
     assert headers[2] == "| env | steps | td3 | paper (td3) | ddpgpp | paper (ddpgpp) | ddpgpp learning-rate-1e-3 |"
@@ -791,3 +791,26 @@ def test_run_sh_s_per_env_settings_name_no_method(tmp_path):
                                "c": "td3 learning-rate-3e-4 batch-size-256 learning-starts-25000", "d": "ddpgpp",
                                "e": "ddpgpp learning-rate-3e-4", "f": "ddpg", "g": "ddpgpp", "h": "ddpgpp",
                                "i": "ddpgpp learning-starts-5000"}
+
+
+def test_each_page_names_each_runs_commits_cpu_kinds_and_resumes(tmp_path):
+    """The Provenance table: a row a run, in name order, with the commits `run.sh publish` recorded (git_commits, else
+    git_commit, else none), the CPU kind of each of its processes once each in order (its config's and its resumes'),
+    and how many resumes its config.json lists."""
+    runs = tmp_path / "runs"
+    amd, intel = "AMD family 26 model 2, torch AVX512", "Intel family 6 model 143, torch AVX512"
+    configs = {"quick__Hopper-v4__ddpg__s10": {"git_commit": "a" * 40, "cpu": amd},
+               "quick__Hopper-v4__ddpg__s2": {"git_commits": ["b" * 40, "c" * 40], "cpu": amd,
+                                             "resumes": [{"cpu": intel}, {"cpu": amd}, {}]},
+               "quick__Hopper-v4__ddpg__s3": {}}
+    for seed, (name, extra) in zip((10, 2, 3), configs.items()):
+        write_run(runs, name, "ddpg", seed, rows(100 * seed, [(1, 1), (2, 1)]))
+        args = {"env": "Hopper-v4", "seed": seed, "total_timesteps": 1000, "exp_name": "quick", "run_name": name}
+        resumes = [{"args": args, **piece} for piece in extra.pop("resumes", [])]
+        config = {"algo": "ddpg", "args": args, **extra, **({"resumes": resumes} if resumes else {})}
+        (runs / name / "config.json").write_text(json.dumps(config))
+    plot("--runs", runs, "--out", tmp_path / "results", "quick", block=NEITHER)
+    assert sections((tmp_path / "results" / "quick.md").read_text())["## Provenance"] == [
+        f"| quick__Hopper-v4__ddpg__s2 | bbbbbbb, ccccccc | {amd}; {intel} | 3 |",
+        "| quick__Hopper-v4__ddpg__s3 | not recorded | not recorded | 0 |",
+        f"| quick__Hopper-v4__ddpg__s10 | aaaaaaa | {amd} | 0 |"]
