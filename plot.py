@@ -596,8 +596,8 @@ def pairs(title, envs, labels, values, decimals=None):
 
 def aggregate(title, envs, labels, values):
     """The across-envs table of a score: per method with runs on every env of the table set where TD3 has a
-    positive mean (the others named), the IQM of its runs' scores over those envs, each divided by TD3's mean on
-    its env, with a stratified-bootstrap interval."""
+    positive mean and every method with runs on several envs has run (the others named), the IQM of its runs'
+    scores over those envs, each divided by TD3's mean on its env, with a stratified-bootstrap interval."""
     if len(envs) < 2:
         return []
     title = f"{title}: across envs"
@@ -605,6 +605,11 @@ def aggregate(title, envs, labels, values):
     without = (f" Left out: {', '.join(lacking)}, where TD3, the normaliser, has no finished run or a mean not "
                "above 0." if lacking else "")
     envs = {env: steps for env, steps in envs.items() if env not in lacking}
+    ran = {label: {env for env in envs if len(values.get((env, label), []))} for label in labels}
+    partial = [env for env in envs if any(len(ran[label]) > 1 and env not in ran[label] for label in labels)]
+    without += (f" Left out: {', '.join(partial)}, where a method with runs on other envs has no finished run yet, "
+                "so that every method is averaged over the same envs." if partial else "")
+    envs = {env: steps for env, steps in envs.items() if env not in partial}
     if len(envs) < 2:
         return [f"## {title}", "", f"No aggregate: fewer than two envs.{without}", ""]
     reference = {env: np.mean(values[env, "td3"]) for env in envs}

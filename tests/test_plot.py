@@ -617,6 +617,23 @@ def test_the_aggregate_leaves_out_the_envs_without_td3_and_names_them(ranked, tm
 
 
 @needs_scipy
+def test_the_aggregate_leaves_out_an_env_that_a_method_of_several_envs_lacks(ranked, tmp_path):
+    """A third env where TD3 and DDPG have run but not ddpgpp (on the other two): the aggregate stays over the two
+    envs that every method of several envs has run, its rows as without the third, and its text names the env; a
+    method on one env alone (ddpgpp propensity) leaves no env out."""
+    plot("--runs", ranked, "--out", tmp_path / "before", block=("matplotlib",))
+    for algo, value in (("ddpg", 5), ("td3", 50)):
+        write_run(ranked, f"r__Ant-v4__{algo}__s1", algo, 1, rows(value, [(5, 1), (5, 1)]), exp="r", env="Ant-v4",
+                  flags=flags_of(algo))
+    plot("--runs", ranked, "--out", tmp_path / "after", block=("matplotlib",))
+    title = "## Final evaluation return: across envs"
+    before, after = ((tmp_path / d / "r.md").read_text() for d in ("before", "after"))
+    assert sections(after)[title] == sections(before)[title] and len(sections(after)[title]) == 2
+    text = after.split(title)[1].split("## ")[0]
+    assert "Over HalfCheetah-v4, Walker2d-v4 (" in text and "Left out: Ant-v4, where a method with runs on" in text
+
+
+@needs_scipy
 def test_regenerated_pages_are_byte_identical(ranked, tmp_path):
     """The bootstrap is seeded: two runs of plot.py into two folders write the same bytes."""
     for out in ("a", "b"):
