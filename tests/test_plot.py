@@ -224,7 +224,8 @@ def test_one_budget_per_env_is_one_table_set(tmp_path):
     assert "| Walker2d-v4 | 2000 | 900.0 ± 0.0 (n=1): 900 | 4753 |" in md
     assert "| Hopper-v4 | 1000 | 300.0 ± 0.0 (n=1): 300 | 2752 |" in md
     assert [line for line in md.splitlines() if line.startswith("## ")] == [
-        "## Final evaluation return", "## Training return, last 10 % of steps", "## Unfinished and missing runs", "## Provenance"]
+        "## Final evaluation return", "## Training return, last 10 % of steps", "## Unfinished and missing runs",
+        "## Provenance"]
     assert "†" not in md
 
 
