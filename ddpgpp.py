@@ -62,7 +62,7 @@ class Args:  # every flag: the algorithm's, then the run's records' and the proc
     log_every: int = flag(1000, "steps between rows of metrics.csv and progress lines", "[1, inf)")
     output_dir: str = flag("runs", "folder that holds the run folders")
     run_name: str = flag("", "run folder name, {seed} filled in (default: env__algo__{seed}__time)")
-    exp_name: str = flag("", "experiment of the run, to group in plots (default: the algorithm)")
+    exp_name: str = flag(ALGO, "experiment of the run, to group in plots")
     checkpoint_every: int = flag(0, "steps between rolling checkpoints (0: at the end)", "[0, inf)")
     save_model: bool = flag(True, "write model.pt at the end of the run and when stopped")
     resume: str = flag("", "continue this model.pt's run with its flags ({seed} in it: its group)")
@@ -449,14 +449,12 @@ def parse_args(argv=None):
         path = path.replace("{seed}", str(given.get("seed", "{seed}")))
         ckpt = load_checkpoint(min(glob.glob(glob.escape(path).replace("{seed}", "*")), default=path))
         keep = Args.__dataclass_fields__ if given.get("resume") else ("env", "hidden_size")  # (--eval-only's)
-        saved = {k: v for k, v in ckpt.get("args", {}).items() if k in keep}
-        one = {} if "{seed}" in given.get("resume", "") else {"seed": ckpt["seed"], "num_seeds": 1}
-        saved = {**saved, "stop_after_step": 0, **one}
+        saved = {**{k: v for k, v in ckpt.get("args", {}).items() if k in keep}, "stop_after_step": 0}
+        saved.update({} if "{seed}" in given.get("resume", "") else {"seed": ckpt["seed"], "num_seeds": 1})
     for key in sorted(k for k in set(given) & set(saved) - CHANGEABLE if given[k] != saved[k]):
         fail(f"--{key.replace('_', '-')} {given[key]!r} is not its checkpoint's {saved[key]!r}: a checkpoint keeps "
              "its run's flags; a resume may change --" + ", --".join(sorted(k.replace("_", "-") for k in CHANGEABLE)))
     a = Args(**{**saved, **given})
-    a.exp_name = a.exp_name or ALGO
     for f in (f for f in dataclasses.fields(Args) if f.metadata["domain"]):
         value, domain = getattr(a, f.name), f.metadata["domain"]
         lo, hi = (float(getattr(a, e[2:].replace("-", "_")) if e[:2] == "--" else e) for e in domain[1:-1].split(", "))
