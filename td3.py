@@ -598,7 +598,8 @@ def restore(args, seeds, agent, buffer, rngs, envs):
             return {key: stacked([p[key] for p in parts]) for key in parts[0]}
         return torch.stack(parts) if parts[0].dim() else parts[0]
     paths = [Path(args.resume.replace("{seed}", str(seed))) for seed in seeds]
-    loaded = [load_checkpoint(path, algo=ALGO, env=args.env, seed=seed) for path, seed in zip(paths, seeds)]
+    loaded = [load_checkpoint(path, algo=ALGO, env=args.env, seed=seed, obs_dim=buffer.obs_dim, act_dim=buffer.act_dim)
+              for path, seed in zip(paths, seeds)]  # (the sizes: an env of that id may have changed since)
     step = loaded[0]["step"]
     for bad, message in [
         (any(c["step"] != step for c in loaded), "its seeds' checkpoints are at different steps (" + ", ".join(
@@ -671,11 +672,12 @@ def run_config(args, device, seed):
 
 def evaluate_checkpoint(args, agent, eval_envs):
     """--eval-only: a checkpoint's deterministic evaluation, its episodes seeded as in its run (or from --seed)."""
-    ckpt, seeds = load_checkpoint(args.checkpoint, algo=ALGO), [args.seed]  # (its seed, unless given: parse_args)
+    ckpt = load_checkpoint(args.checkpoint, algo=ALGO, obs_dim=agent.actor.weights[0].shape[1],
+                           act_dim=len(agent.actor.low))  # (its env, width and seed: parse_args's, from it)
     agent.actor.load_state_dict({name: t[None] for name, t in ckpt["actor"].items()})  # (with the seed axis)
-    [(mean, std, success)] = evaluate(agent.actor, eval_envs, seeds, args.eval_episodes)
+    [(mean, std, success)] = evaluate(agent.actor, eval_envs, [args.seed], args.eval_episodes)
     print(f"eval return {mean:.2f} +- {std:.2f} over {args.eval_episodes} episodes" + f", success rate {success:.2f}"
-          * (not math.isnan(success)) + f" (step {ckpt['step']}, episodes of seed {seeds[0]})")
+          * (not math.isnan(success)) + f" (step {ckpt['step']}, episodes of seed {args.seed})")
     return {"eval_return": mean, "eval_std": std, "eval_success": success}
 
 

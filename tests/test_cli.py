@@ -612,6 +612,21 @@ def test_checkpoint_for_another_env_or_network_is_refused(algo, short_run, flags
     assert_one_line_error(algo, error_of(algo, argv), *words, paths=[path])
 
 
+@pytest.mark.parametrize("mode", ["eval-only", "resume"])
+@pytest.mark.parametrize("key", ["obs_dim", "act_dim"])
+def test_a_checkpoint_of_other_space_sizes_than_its_envs_is_refused(algo, short_run, tmp_path, mode, key):
+    """A checkpoint whose observation or action size is not its env's (an env of that id changed since its run) is
+    refused in one line naming both sizes, by --eval-only and by --resume."""
+    ckpt = torch.load(short_run(algo)[1] / "model.pt", weights_only=False)
+    here = ckpt[key]  # (Pendulum-v1's: 3 observations, 1 action)
+    path = tmp_path / "r" / "model.pt"
+    path.parent.mkdir()
+    torch.save({**ckpt, key: 99}, path)
+    argv = ["--eval-only", "--checkpoint", str(path)] if mode == "eval-only" else ["--resume", str(path)]
+    assert_one_line_error(algo, error_of(algo, ["--threads", "1", *argv]), f"{key} 99", f"has {here}",
+                          paths=[path])
+
+
 def test_refused_resume_leaves_the_run_untouched(algo, ddpg, td3, short_run, tmp_path):
     """--resume of another algorithm's run is refused with one line, before anything in that run's
     folder changes (a copy of the run, so the shared one stays as it was)."""
