@@ -528,10 +528,6 @@ def section(title, text, columns, rows):
     return [f"## {title}", "", text, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)] + rows + [""]
 
 
-def natural_name(run):
-    return natural(run["name"])
-
-
 def provenance(runs):
     """Each run's kit commits, CPU kinds and resumes, as its config.json records them."""
     text = ("Each run's kit commit (several where a resume ran another; `run.sh publish` reads them from its run.log), "
@@ -539,7 +535,8 @@ def provenance(runs):
             "before it, the page's notes name the machine), and how often it was resumed from a checkpoint (one at "
             "an episode's end continues exactly; one mid-episode starts a new episode there).")
     rows = [f"| {r['name']} | {', '.join(c[:7] for c in r['commits']) or 'not recorded'} | "
-            f"{'; '.join(r['cpus']) or 'not recorded'} | {r['resumes']} |" for r in sorted(runs, key=natural_name)]
+            f"{'; '.join(r['cpus']) or 'not recorded'} | {r['resumes']} |"
+            for r in sorted(runs, key=lambda r: natural(r["name"]))]
     return section("Provenance", text, ["run", "kit commit", "CPU kind", "resumes"], rows)
 
 
