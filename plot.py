@@ -705,7 +705,7 @@ def report(exp, runs, runs_dir):
     sets = table_sets(runs)
     seeds = sorted({r["seed"] for r in runs})
     finished = sum(r["finished"] for r in runs)
-    lines = [f"# {exp}", "", f"{len(runs)} runs in `{runs_dir}` ({finished} finished), seeds "
+    lines = [f"# {exp}", "", f"{len(runs)} run{'s' * (len(runs) != 1)} in `{runs_dir}` ({finished} finished), seeds "
              f"{', '.join(map(str, seeds))}; budgets: {budgets(runs)}. Cells are mean ± population std (numpy's "
              "default, ddof=0) over the finished seeds, n = seeds, then each finished seed's value in seed order "
              "(integers; 1 decimal where all are below 100 in size).", ""]
@@ -841,7 +841,8 @@ def main(argv=None):
         text, notes = report(exp, these, args.runs)
         (out / f"{exp}.md").write_text(text)
         wrote = [str(out / f"{exp}.md")] + ([str(out / f"{exp}.png")] if plot(exp, these, out / f"{exp}.png") else [])
-        print(f"{exp}: {len(these)} runs, {sum(r['finished'] for r in these)} finished; wrote {', '.join(wrote)}")
+        finished, s = sum(r["finished"] for r in these), "s" * (len(these) != 1)
+        print(f"{exp}: {len(these)} run{s}, {finished} finished; wrote {', '.join(wrote)}")
         for note in notes:
             print(f"  {note}")
 

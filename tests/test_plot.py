@@ -422,6 +422,19 @@ def test_wall_time(tmp_path):
     assert "| HalfCheetah-v4 | 1000 | 4.0 ± 1.0 (n=2): 3.0, 5.0 † | 1.0 ± 0.0 (n=1): 1.0 |" in cells
 
 
+def test_a_page_and_the_console_count_one_run_as_one_run(tmp_path):
+    """A quick start's single run reads "1 run", on its page and in plot.py's line; several read "N runs"."""
+    runs = tmp_path / "runs"
+    write_run(runs, "Pendulum-v1__ddpgpp__1__1700000000", "ddpgpp", 1, rows(-150, [(-200, 1), (-100, 1)]), exp="",
+              env="Pendulum-v1")
+    for name in ("quick__Hopper-v4__td3__s1", "quick__Hopper-v4__td3__s2"):
+        write_run(runs, name, "td3", int(name[-1]), rows(300, [(100, 1), (200, 3)]))
+    out = plot("--runs", runs, "--out", tmp_path / "results", "ddpgpp", "quick", block=NEITHER).stdout
+    assert "ddpgpp: 1 run, 1 finished" in out and "quick: 2 runs, 2 finished" in out
+    assert (tmp_path / "results" / "ddpgpp.md").read_text().splitlines()[2].startswith("1 run in ")
+    assert (tmp_path / "results" / "quick.md").read_text().splitlines()[2].startswith("2 runs in ")
+
+
 def test_cleanrls_td3_stands_beside_td3_at_cleanrls_settings_too(tmp_path):
     """mujoco1m's diagnostic arm, td3 at CleanRL's settings as run.sh runs it: CleanRL's HalfCheetah number stands
     beside it as beside plain td3 (the same training-return statistic on both sides)."""
