@@ -562,7 +562,8 @@ def test_bench_times_cleanrls_file_and_td3_as_their_users_run_them(tmp_path, mon
     """`run.sh bench --cleanrl DIR` starts CleanRL's TD3 file with DIR's own Python, from DIR's checkout (PYTHONPATH),
     and td3.py with this Python, both in the user's environment without any variable the kit sets (threads, OpenMP
     waits, MKL and ATen settings, torch's caches), the same env, batch and learning starts, two budgets apart by the
-    steps timed; the rate is the steps over the difference of the two processes' wall times."""
+    steps timed; the rate is the steps over the difference of the two processes' wall times. CleanRL's file at one
+    thread gets OMP_NUM_THREADS=1 and nothing else of the kit's."""
     kit_variables = {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "KMP_BLOCKTIME": "0",
                      "ATEN_CPU_CAPABILITY": "avx2", "TORCHINDUCTOR_CACHE_DIR": str(tmp_path)}
     for name, value in {**kit_variables, "A_USER_SETTING": "kept"}.items():
@@ -591,12 +592,15 @@ def test_bench_times_cleanrls_file_and_td3_as_their_users_run_them(tmp_path, mon
     assert [env.get("PYTHONPATH") for _, env in calls[::2]] == [str(tmp_path), os.environ.get("PYTHONPATH")]
     totals = [int(cmd[cmd.index("--total-timesteps") + 1]) for cmd, _ in calls]
     assert totals[1] - totals[0] == totals[3] - totals[2] == 600
+    cmd, env = bench.cleanrl_command("256", one_thread=True)  # CleanRL's file on one core: that variable alone
+    assert cmd == bench.cleanrl_command("256")[0] and set(env) & set(kit_variables) == {"OMP_NUM_THREADS"}
+    assert env["OMP_NUM_THREADS"] == "1" and env["A_USER_SETTING"] == "kept"
 
 
 def test_bench_divides_each_file_by_its_cleanrl_counterpart(tmp_path, monkeypatch, capsys):
     """`run.sh bench --cleanrl DIR --files 'ddpg td3 ddpgpp'`: ddpg.py is timed against CleanRL's
     ddpg_continuous_action.py, td3.py and ddpgpp.py against its td3_continuous_action.py, each at every batch and
-    at K seeds, every ratio over the counterpart's rate of the same round and batch."""
+    at K seeds, every ratio over the counterpart's rate of the same round and batch, as run and at one thread."""
     bench = tool("bench", monkeypatch)
     (tmp_path / "cleanrl").mkdir()
     for algo in ("ddpg", "td3"):
@@ -605,12 +609,17 @@ def test_bench_divides_each_file_by_its_cleanrl_counterpart(tmp_path, monkeypatc
                            "--batches", "100 256"])
     rate = {"ddpg_continuous_action.py": 100, "td3_continuous_action.py": 50, "ddpg.py": 150, "td3.py": 60,
             "ddpgpp.py": 40}
-    monkeypatch.setattr(bench, "process_rate", lambda command, seeds, steps: rate[Path(command[0][1]).name] * seeds)
+    monkeypatch.setattr(bench, "process_rate", lambda command, seeds, steps: rate[Path(command[0][1]).name] * seeds
+                        / (1 + (command[1].get("OMP_NUM_THREADS") == "1")))  # (CleanRL at one thread: half)
     bench.compare_with_cleanrl()
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and ".py" in line]
     rows = {cells[0].strip(): cells[2].strip().split()[0] for cells in (line.split("|")[1:-1] for line in lines)}
-    assert rows == {**{f"CleanRL {a}_continuous_action.py, batch {b}": "1.00x" for a in ("ddpg", "td3")
-                       for b in ("100", "256")},
+    over_one_thread = {cells[0].strip(): cells[3].strip().split()[0] for cells in (line.split("|")[1:-1]
+                                                                                  for line in lines)}
+    assert over_one_thread["td3.py, batch 256"] == "2.40x" and over_one_thread["ddpg.py --num-seeds 4, batch 100"] == (
+        "12.00x") and over_one_thread["CleanRL td3_continuous_action.py at OMP_NUM_THREADS=1, batch 100"] == "1.00x"
+    assert rows == {**{f"CleanRL {a}_continuous_action.py{one}, batch {b}": r for a in ("ddpg", "td3")
+                       for b in ("100", "256") for one, r in (("", "1.00x"), (" at OMP_NUM_THREADS=1", "0.50x"))},
                     **{f"{f}.py, batch {b}": ratio for f, ratio in (("ddpg", "1.50x"), ("td3", "1.20x"),
                                                                       ("ddpgpp", "0.80x")) for b in ("100", "256")},
                     "ddpg.py --num-seeds 4, batch 100": "6.00x", "td3.py --num-seeds 4, batch 100": "4.80x",

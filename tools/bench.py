@@ -8,7 +8,8 @@ earlier commit, say) in the same rounds, each configuration's ratio to it. docs/
 with its own .venv; ddpg.py against ddpg_continuous_action.py, td3.py and ddpgpp.py against td3_continuous_action.py)
 as their users would run them: whole processes, each in its own Python and an environment without the variables the
 kit sets, the update phase's rate from two budgets of one command (start-up, the random phase and the end cancel),
-rounds interleaved; one seed at each --batches, and --num-seeds K at the largest of --ks.
+rounds interleaved; one seed at each --batches, and --num-seeds K at the largest of --ks; and CleanRL's files at
+OMP_NUM_THREADS=1 too (one core, as one seed of the kit).
 --profile instead says where a step's time goes: each phase of a step in ms, and the update's matmul and Adam shares.
 
     ./run.sh bench [--env E] [--rounds N] [--steps N] [--learning-starts N] [--ks 'K ...'] [--batches 'B ...']
@@ -102,13 +103,15 @@ def seed_sps(name, flags, k, out):
 CLEANRL_FILE = {"ddpg": "ddpg", "td3": "td3", "ddpgpp": "td3"}  # each kit file's CleanRL counterpart (DDPG++: twin Q)
 
 
-def cleanrl_command(batch, algo="td3"):
+def cleanrl_command(batch, algo="td3", one_thread=False):
     """CleanRL's file of algo (ddpg, td3) as its README runs it (from its checkout, its own venv and packages), at the
-    kit's env, batch and learning starts; and the environment its process gets: the user's, none of the kit's."""
+    kit's env, batch and learning starts; and the environment its process gets: the user's, none of the kit's (with
+    one_thread, OMP_NUM_THREADS=1: torch's threads one, as a user sets it to run several side by side)."""
     root, name = Path(A.cleanrl), f"{algo}_continuous_action.py"
     script = next(p for p in (root / "cleanrl" / name, root / name) if p.is_file())
     return ([str(root / ".venv" / "bin" / "python"), str(script), "--env-id", A.env, "--learning-starts",
-             str(A.learning_starts), "--batch-size", batch, "--no-cuda"], {**USER_ENV, "PYTHONPATH": str(root)})
+             str(A.learning_starts), "--batch-size", batch, "--no-cuda"],
+            {**USER_ENV, "PYTHONPATH": str(root), **({"OMP_NUM_THREADS": "1"} if one_thread else {})})
 
 
 def kit_command(batch, k, name="td3"):
@@ -136,13 +139,15 @@ def process_rate(command, seeds, steps):
 
 
 def compare_with_cleanrl():
-    """--cleanrl: CleanRL's files and each of --files one seed at each batch, then each at K = max(--ks) at the
-    first batch, round-robin; each rate, and each file's over its CleanRL counterpart's at the same batch within each
-    round."""
+    """--cleanrl: CleanRL's files (as run, and at one thread) and each of --files one seed at each batch, then each at
+    K = max(--ks) at the first batch, round-robin; each rate, and each over its CleanRL counterpart's as run, at the
+    same batch within each round."""
     k, clean = max(A.ks), "CleanRL {}_continuous_action.py".format
     cleanrls = sorted({CLEANRL_FILE[f] for f in A.files})
     runs = [run for b in A.batches for run in [  # at each batch CleanRL's files, then the kit's, in turn
         *[(f"{clean(algo)}, batch {b}", cleanrl_command(b, algo), 1, 2 * A.steps, b, algo) for algo in cleanrls],
+        *[(f"{clean(algo)} at OMP_NUM_THREADS=1, batch {b}", cleanrl_command(b, algo, one_thread=True), 1,
+           2 * A.steps, b, algo) for algo in cleanrls],
         *[(f"{f}.py, batch {b}", kit_command(b, 1, f), 1, 2 * A.steps, b, CLEANRL_FILE[f]) for f in A.files]]]
     b = A.batches[0]
     runs += [(f"{f}.py --num-seeds {k}, batch {b}", kit_command(b, k, f), k, max(2 * A.steps // k, 100), b,
@@ -154,13 +159,16 @@ def compare_with_cleanrl():
             print(f"round {i + 1}/{A.rounds}: {label}: {rates[label][-1]:.0f} seed-steps/s", file=sys.stderr)
     print(f"\n{A.env}, whole processes, each in its own Python and environment: seed-steps per second of the update "
           f"phase (two budgets, learning starts {A.learning_starts}), {A.rounds} rounds, median (min-max); over "
-          "its CleanRL counterpart at the same batch, the median (min-max) of the rounds' ratios:\n")
-    print("| program | seed-steps/s | over CleanRL's |\n| --- | ---: | ---: |")
+          "its CleanRL counterpart at the same batch, as run and at one thread, the median (min-max) of the rounds' "
+          "ratios:\n")
+    print("| program | seed-steps/s | over CleanRL's | over CleanRL's at one thread |\n| --- | ---: | ---: | ---: |")
     for label, _, _, _, b, algo in runs:
-        values = rates[label]
-        ratios = sorted(x / y for x, y in zip(values, rates[f"{clean(algo)}, batch {b}"]))
+        values, cells = rates[label], []
+        for base in (f"{clean(algo)}, batch {b}", f"{clean(algo)} at OMP_NUM_THREADS=1, batch {b}"):
+            ratios = sorted(x / y for x, y in zip(values, rates[base]))
+            cells.append(f"{statistics.median(ratios):.2f}x ({ratios[0]:.2f}-{ratios[-1]:.2f})")
         print(f"| {label} | {statistics.median(values):.0f} ({min(values):.0f}-{max(values):.0f}) | "
-              f"{statistics.median(ratios):.2f}x ({ratios[0]:.2f}-{ratios[-1]:.2f}) |")
+              + " | ".join(cells) + " |")
 
 
 def profile_step():
