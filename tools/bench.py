@@ -140,8 +140,8 @@ def process_rate(command, seeds, steps):
 
 def compare_with_cleanrl():
     """--cleanrl: CleanRL's files (as run, and at one thread) and each of --files one seed at each batch, then each at
-    K = max(--ks) at the first batch, round-robin; each rate, and each over its CleanRL counterpart's as run, at the
-    same batch within each round."""
+    K = max(--ks) at the first batch, round-robin; each rate, and each over its CleanRL counterpart's (as run, and at
+    one thread) at the same batch within each round."""
     k, clean = max(A.ks), "CleanRL {}_continuous_action.py".format
     cleanrls = sorted({CLEANRL_FILE[f] for f in A.files})
     runs = [run for b in A.batches for run in [  # at each batch CleanRL's files, then the kit's, in turn
