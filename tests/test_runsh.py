@@ -613,11 +613,10 @@ def test_bench_divides_each_file_by_its_cleanrl_counterpart(tmp_path, monkeypatc
                         / (1 + (command[1].get("OMP_NUM_THREADS") == "1")))  # (CleanRL at one thread: half)
     bench.compare_with_cleanrl()
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and ".py" in line]
-    rows = {cells[0].strip(): cells[2].strip().split()[0] for cells in (line.split("|")[1:-1] for line in lines)}
-    over_one_thread = {cells[0].strip(): cells[3].strip().split()[0] for cells in (line.split("|")[1:-1]
-                                                                                  for line in lines)}
-    assert over_one_thread["td3.py, batch 256"] == "2.40x" and over_one_thread["ddpg.py --num-seeds 4, batch 100"] == (
-        "12.00x") and over_one_thread["CleanRL td3_continuous_action.py at OMP_NUM_THREADS=1, batch 100"] == "1.00x"
+    ratios = {c[0].strip(): [x.split()[0] for x in c[2:]] for c in (line.split("|")[1:-1] for line in lines)}
+    rows = {label: as_run for label, (as_run, _) in ratios.items()}  # over CleanRL's as run; then at one thread:
+    assert ratios["td3.py, batch 256"][1] == "2.40x" and ratios["ddpg.py --num-seeds 4, batch 100"][1] == "12.00x"
+    assert ratios["CleanRL td3_continuous_action.py at OMP_NUM_THREADS=1, batch 100"][1] == "1.00x"
     assert rows == {**{f"CleanRL {a}_continuous_action.py{one}, batch {b}": r for a in ("ddpg", "td3")
                        for b in ("100", "256") for one, r in (("", "1.00x"), (" at OMP_NUM_THREADS=1", "0.50x"))},
                     **{f"{f}.py, batch {b}": ratio for f, ratio in (("ddpg", "1.50x"), ("td3", "1.20x"),
