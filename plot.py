@@ -841,8 +841,8 @@ def main(argv=None):
         text, notes = report(exp, these, args.runs)
         (out / f"{exp}.md").write_text(text)
         wrote = [str(out / f"{exp}.md")] + ([str(out / f"{exp}.png")] if plot(exp, these, out / f"{exp}.png") else [])
-        finished, s = sum(r["finished"] for r in these), "s" * (len(these) != 1)
-        print(f"{exp}: {len(these)} run{s}, {finished} finished; wrote {', '.join(wrote)}")
+        finished = sum(r["finished"] for r in these)
+        print(f"{exp}: {len(these)} run{'s' * (len(these) != 1)}, {finished} finished; wrote {', '.join(wrote)}")
         for note in notes:
             print(f"  {note}")
 
