@@ -6,12 +6,12 @@ Reads DIR/*/config.json and metrics.csv, groups the runs by experiment (--exp-na
 (from the flags the run was made with, whatever its folder is named: the algorithm, then each flag that differs
 from its file's default or from run.sh's per-env setting, as run.sh names its method folders: "ddpgpp propensity",
 "ddpgpp learning-rate-1e-3"; see method), and writes for each experiment results/<experiment>.md (final
-deterministic eval return and mean training return over the last 10 % of steps, mean +- population std over seeds
-and each seed's value, next to the paper's numbers; the training wall time; for the methods with propensity
-columns, the classifier's accuracy, mean raw beta, mean beta~ and ESS over the last 10 % of steps and the
-coefficient of variation of mean beta after the first 10 %, as the same summaries) and results/<experiment>.png
-(eval-return curves, mean +- std over seeds; those four propensity quantities where there are
-propensity runs; success rate where the env reports one). Partial sweeps work: the tables hold the
+deterministic eval return, mean training return over the last 10 % of steps and the highest eval return, mean +-
+population std over seeds and each seed's value, next to the paper's and the anchors' numbers; the training wall
+time; for the methods with propensity columns, the classifier's accuracy, mean raw beta, mean beta~ and ESS over the
+last 10 % of steps and the coefficient of variation of mean beta after the first 10 %, as the same summaries) and
+results/<experiment>.png (eval-return curves, mean +- std over seeds; those four propensity quantities where there
+are propensity runs; success rate where the env reports one). Partial sweeps work: the tables hold the
 finished runs and say which runs are unfinished or missing.
 Budgets: where an env has runs of several budgets (--total-timesteps), there is one table set (and
 one eval-return panel per env) per budget B, largest first: the envs with runs of B, and every
@@ -57,13 +57,19 @@ PAPER_RETURN = {
     ("Humanoid", "ddpgpp propensity"): 6384,
 }
 PAPER_SUCCESS = {("AdroitHandDoor", "td3"): 0, ("AdroitHandDoor", "ddpgpp"): 34}
-# CleanRL's published TD3 at 1M steps (training return): beside the training return of the rows of that budget only
-CLEANRL_BUDGET = 1000000
+# The anchors' numbers at 1M steps, beside ours on the rows of that budget only: CleanRL's published TD3 and DDPG
+# (training return) and the TD3 paper's Table 1 (highest evaluation over training)
+ANCHOR_BUDGET = 1000000
 CLEANRL = "its published TD3 and DDPG (3 seeds, training return, mean ± std; lr 3e-4, batch 256, 25k random steps)"
 CLEANRL_TRAIN = {("Hopper", "td3"): "3135 ± 360", ("HalfCheetah", "td3"): "9583 ± 126",
                  ("Walker2d", "td3"): "4058 ± 659", ("Humanoid", "td3"): "5035 ± 22",
                  ("HalfCheetah", "ddpg"): "10374 ± 157", ("Hopper", "ddpg"): "1577 ± 819",
                  ("Walker2d", "ddpg"): "1240 ± 390", ("Humanoid", "ddpg"): "1700 ± 694"}
+TD3_PAPER = ("its Table 1 (10 seeds, the max average return over 1M steps, ± one std over seeds; gym v1 tasks, "
+             "lr 1e-3, batch 100; its own DDPG without a std)")
+TD3_PAPER_MAX = {("HalfCheetah", "td3"): "9637 ± 859", ("Hopper", "td3"): "3564 ± 115",
+                 ("Walker2d", "td3"): "4683 ± 540", ("Ant", "td3"): "4372 ± 1000", ("HalfCheetah", "ddpg"): "8577",
+                 ("Hopper", "ddpg"): "1860", ("Walker2d", "ddpg"): "3098", ("Ant", "ddpg"): "889"}
 # run.sh's td3 at CleanRL's settings on HalfCheetah (mujoco1m's diagnostic arm): CleanRL's number beside it too
 CLEANRL_TRAIN["HalfCheetah", "td3 learning-rate-3e-4 batch-size-256 learning-starts-25000"] = CLEANRL_TRAIN[
     "HalfCheetah", "td3"]
@@ -349,6 +355,13 @@ def variation(run, column="beta_mean"):
     mean."""
     values = past(run, column, 0.1)
     return float(values.std() / values.mean() * 100) if len(values) else math.nan
+
+
+def highest(run):
+    """The highest eval_return of the run's rows (of a longer run cut to a budget: up to it)."""
+    values = run["metrics"].get("eval_return", np.array([]))
+    values = values[np.isfinite(values)]
+    return float(values.max()) if len(values) else math.nan
 
 
 def late_train_return(run):
@@ -663,8 +676,14 @@ def tables(runs, envs, budget=None, ranked=False):
     lines += scored(f"Training return, last 10 % of steps{at}",
                     "Mean return of the training episodes (with exploration noise) that ended in the last 10 % of "
                     "steps, rows weighted by train_episodes: what CleanRL reports."
-                    + (f" CleanRL: {CLEANRL}, at {CLEANRL_BUDGET} steps." if CLEANRL_BUDGET in envs.values() else ""),
-                    late_train_return, paper=CLEANRL_TRAIN, source="CleanRL", budget=CLEANRL_BUDGET)
+                    + (f" CleanRL: {CLEANRL}, at {ANCHOR_BUDGET} steps." if ANCHOR_BUDGET in envs.values() else ""),
+                    late_train_return, paper=CLEANRL_TRAIN, source="CleanRL", budget=ANCHOR_BUDGET)
+    lines += table(f"Highest evaluation return over training{at}",
+                   "The highest deterministic evaluation return of the run's rows of metrics.csv (one every "
+                   "--eval-every steps): the measure of the anchors that report a maximum over training."
+                   + (f" TD3 paper: {TD3_PAPER}, at {ANCHOR_BUDGET} steps; a maximum of the seeds' mean curve is at "
+                      "most the mean of the seeds' maxima given here." if ANCHOR_BUDGET in envs.values() else ""),
+                   envs, labels, cell(highest), TD3_PAPER_MAX, footnote, "TD3 paper", ANCHOR_BUDGET)
     if any(not math.isnan(wall_minutes(r)) for here in cells.values() for r in here):
         lines += table(f"Training wall time (minutes){at}",
                        "The time column of metrics.csv (seconds since the run's process started) summed over the "

@@ -124,8 +124,9 @@ def test_tables_and_notes(runs, tmp_path):
     # (test_propensity_diagnostics) of the one propensity run, whose rows all have accuracy 0.6 and
     # beta 0.3 and no beta~ or ESS: its only method column
     assert [line for line in lines if line.startswith("## ")] == [
-        "## Final evaluation return", "## Training return, last 10 % of steps"] + PROPENSITY_TITLES + [
-        "## Unfinished and missing runs", "## Provenance"]
+        "## Final evaluation return", "## Training return, last 10 % of steps",
+        "## Highest evaluation return over training"] + PROPENSITY_TITLES + ["## Unfinished and missing runs",
+                                                                            "## Provenance"]
     assert [rows for title, rows in sections(md).items() if title in PROPENSITY_TITLES] == [
         ["| Hopper-v4 | 1000 | 0.600 ± 0.000 (n=1): 0.600 |"], ["| Hopper-v4 | 1000 | 0.300 ± 0.000 (n=1): 0.300 |"],
         ["| Hopper-v4 | 1000 | – |"], ["| Hopper-v4 | 1000 | – |"],
@@ -224,8 +225,8 @@ def test_one_budget_per_env_is_one_table_set(tmp_path):
     assert "| Walker2d-v4 | 2000 | 900.0 ± 0.0 (n=1): 900 | 4753 |" in md
     assert "| Hopper-v4 | 1000 | 300.0 ± 0.0 (n=1): 300 | 2752 |" in md
     assert [line for line in md.splitlines() if line.startswith("## ")] == [
-        "## Final evaluation return", "## Training return, last 10 % of steps", "## Unfinished and missing runs",
-        "## Provenance"]
+        "## Final evaluation return", "## Training return, last 10 % of steps",
+        "## Highest evaluation return over training", "## Unfinished and missing runs", "## Provenance"]
     assert "†" not in md
 
 
@@ -340,7 +341,7 @@ def test_cleanrls_td3_stands_beside_the_training_return_of_its_budget_only(two_b
     """CleanRL's published TD3 training return: a column beside td3's in the training-return table of the rows of
     its budget (here the fixture's 2000 steps stand for its 1M), in no table of another budget, in no eval table."""
     plot_module = load_plot()
-    plot_module.CLEANRL_BUDGET = 2000
+    plot_module.ANCHOR_BUDGET = 2000
     runs, _ = plot_module.load_runs(two_budgets)
     lines = plot_module.report("mid", plot_module.runs_of("mid", runs), two_budgets)[0].splitlines()
     tables = {title: lines[i + 4:] for i, title in enumerate(lines) if title.startswith("## ")}
@@ -362,14 +363,16 @@ def test_tables_per_budget(two_budgets, tmp_path):
     # one table set per budget, largest first
     assert [line for line in lines if line.startswith("## ")] == [
         "## Final evaluation return, 2000 steps", "## Training return, last 10 % of steps, 2000 steps",
+        "## Highest evaluation return over training, 2000 steps",
         "## Final evaluation return, 1000 steps", "## Training return, last 10 % of steps, 1000 steps",
-        "## Unfinished and missing runs", "## Provenance"]
+        "## Highest evaluation return over training, 1000 steps", "## Unfinished and missing runs", "## Provenance"]
     headers = [line for line in lines if line.startswith("| env |")]
     assert headers[0] == "| env | steps | td3 | paper (td3) | ddpgpp | paper (ddpgpp) |"
-    assert headers[2] == "| env | steps | td3 | paper (td3) | ddpgpp | paper (ddpgpp) | ddpgpp learning-rate-1e-3 |"
+    assert headers[3] == "| env | steps | td3 | paper (td3) | ddpgpp | paper (ddpgpp) | ddpgpp learning-rate-1e-3 |"
     cheetah = [line for line in lines if line.startswith("| HalfCheetah-v4 |")]
     walker = [line for line in lines if line.startswith("| Walker2d-v4 |")]
-    assert len(cheetah) == 4 and len(walker) == 2    # Walker2d has no 1000-step runs: not in those tables
+    assert len(cheetah) == 6 and len(walker) == 3    # Walker2d has no 1000-step runs: not in those tables
+    cheetah = cheetah[:2] + cheetah[3:5]  # the final eval and training return (the highest eval: its own test)
     # 2000 steps: the last rows, seeds in seed order (1, 2, 10); ddpgpp: the finished seed 1 alone
     assert cheetah[0] == ("| HalfCheetah-v4 | 2000 | 4000.0 ± 816.5 (n=3): 3000, 5000, 4000 | 12507 | "
                           "2500.0 ± 0.0 (n=1): 2500 | 15342 |")
@@ -386,7 +389,7 @@ def test_tables_per_budget(two_budgets, tmp_path):
                           "200.0 ± 50.0 (n=2): 150, 250 † | 43.5 ± 14.4 (n=3): 60.0, 25.0, 45.5 |")
     footnote = ("† the first 1000 steps of the longer runs: their rows of metrics.csv up to step 1000 (same flags "
                 "and code as a run of 1000 steps")
-    assert md.count(footnote) == 2 and "† the first 2000" not in md
+    assert md.count(footnote) == 3 and "† the first 2000" not in md
     assert md.index(footnote) > md.index("## Final evaluation return, 1000 steps")
     # notes: the unfinished run, and the missing seed per budget
     for note in ("unfinished: mid__HalfCheetah-v4__ddpgpp__s2 at step 1500 of 2000",
@@ -394,7 +397,10 @@ def test_tables_per_budget(two_budgets, tmp_path):
                  "missing: HalfCheetah-v4 ddpgpp seeds 10 (1000 steps)"):
         assert f"- {note}" in md and note in stdout
     assert sum(line.startswith("- ") for line in lines) == 3
-    assert "77777" not in tables_of(md) and "88888" not in tables_of(md)
+    # the eval and training return at 1500 and 1800: only in the highest evaluation of 2000 steps
+    assert [title for title, rows in sections(md).items() if "77777" in "".join(rows)] == [
+        "## Highest evaluation return over training, 2000 steps"]
+    assert "88888" not in tables_of(md)
 
 
 def test_wall_time(tmp_path):
@@ -450,6 +456,32 @@ def test_cleanrls_td3_stands_beside_td3_at_cleanrls_settings_too(tmp_path):
     arm = "td3 learning-rate-3e-4 batch-size-256 learning-starts-25000"
     assert table[0] == f"| env | steps | td3 | CleanRL (td3) | {arm} | CleanRL ({arm}) |"
     assert table[2].split(" | ")[3:] == ["9583 ± 126", "9000.0 ± 0.0 (n=1): 9000", "9583 ± 126 |"]
+
+
+def test_the_highest_evaluation_is_each_runs_maximum_beside_the_td3_papers_at_its_budget(two_budgets):
+    """The highest-evaluation table: each finished run's largest eval_return wherever it lies (here at step 1500,
+    between an early and the final eval), of a longer run cut to a budget its largest up to it; the TD3 paper's
+    Table 1 beside td3 on the rows of the anchors' budget only (here the fixture's 2000 steps stand for its 1M)."""
+    plot_module = load_plot()
+    plot_module.ANCHOR_BUDGET = 2000
+    runs, _ = plot_module.load_runs(two_budgets)
+    md = plot_module.report("mid", plot_module.runs_of("mid", runs), two_budgets)[0]
+    lines = md.splitlines()
+    header = lambda title: lines[lines.index(title) + 4]
+    tables = sections(md)
+    assert header("## Highest evaluation return over training, 2000 steps") == (
+        "| env | steps | td3 | TD3 paper (td3) | ddpgpp |")
+    assert tables["## Highest evaluation return over training, 2000 steps"] == [
+        "| HalfCheetah-v4 | 2000 | 77777.0 ± 0.0 (n=3): 77777, 77777, 77777 | 9637 ± 859 | "
+        "77777.0 ± 0.0 (n=1): 77777 |",
+        "| Walker2d-v4 | 2000 | 77777.0 ± 0.0 (n=3): 77777, 77777, 77777 | 4683 ± 540 | – |"]
+    # 1000 steps: the evals at 500 (-1000) and 1000 of the cut runs, daggered; no TD3 paper column
+    assert header("## Highest evaluation return over training, 1000 steps") == (
+        "| env | steps | td3 | ddpgpp | ddpgpp learning-rate-1e-3 |")
+    assert tables["## Highest evaluation return over training, 1000 steps"] == [
+        "| HalfCheetah-v4 | 1000 | 500.0 ± 163.3 (n=3): 300, 500, 700 † | 300.0 ± 100.0 (n=2): 200, 400 † | "
+        "800.0 ± 163.3 (n=3): 600, 800, 1000 |"]
+    assert "TD3 paper: its Table 1 (10 seeds, the max average return" in md and "at 2000 steps;" in md
 
 
 def test_a_page_names_its_budgets_and_the_papers(runs, tmp_path):
