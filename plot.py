@@ -65,6 +65,7 @@ CLEANRL_TRAIN = {("Hopper", "td3"): "3135 ± 360", ("HalfCheetah", "td3"): "9583
                  ("Walker2d", "td3"): "4058 ± 659", ("Humanoid", "td3"): "5035 ± 22",
                  ("HalfCheetah", "ddpg"): "10374 ± 157", ("Hopper", "ddpg"): "1577 ± 819",
                  ("Walker2d", "ddpg"): "1240 ± 390", ("Humanoid", "ddpg"): "1700 ± 694"}
+# The TD3 paper (Fujimoto, van Hoof, Meger, 2018, arXiv 1802.09477), Table 1: TD3 and its DDPG ("Our DDPG")
 TD3_PAPER = ("its Table 1 (10 seeds, the max average return over 1M steps, ± one std over seeds; gym v1 tasks, "
              "lr 1e-3, batch 100; its own DDPG without a std)")
 TD3_PAPER_MAX = {("HalfCheetah", "td3"): "9637 ± 859", ("Hopper", "td3"): "3564 ± 115",
