@@ -648,6 +648,7 @@ def tables(runs, envs, budget=None, ranked=False):
     cells, labels = grid(runs, envs)
     done = {key: [r for r in here if r["finished"]] for key, here in cells.items()}
     at = f", {budget} steps" if budget else ""
+    anchored = ANCHOR_BUDGET in envs.values()  # rows at the anchors' budget: their numbers beside ours
 
     footnote = (f"† the first {budget} steps of the longer runs: their rows of metrics.csv up to step {budget} (same "
                 f"flags and code as a run of {budget} steps, and the same computation where no resume fell mid-episode "
@@ -677,13 +678,13 @@ def tables(runs, envs, budget=None, ranked=False):
     lines += scored(f"Training return, last 10 % of steps{at}",
                     "Mean return of the training episodes (with exploration noise) that ended in the last 10 % of "
                     "steps, rows weighted by train_episodes: what CleanRL reports."
-                    + (f" CleanRL: {CLEANRL}, at {ANCHOR_BUDGET} steps." if ANCHOR_BUDGET in envs.values() else ""),
+                    + (f" CleanRL: {CLEANRL}, at {ANCHOR_BUDGET} steps." if anchored else ""),
                     late_train_return, paper=CLEANRL_TRAIN, source="CleanRL", budget=ANCHOR_BUDGET)
     lines += table(f"Highest evaluation return over training{at}",
                    "The highest deterministic evaluation return of the run's rows of metrics.csv (one every "
                    "--eval-every steps): the measure of the anchors that report a maximum over training."
                    + (f" TD3 paper: {TD3_PAPER}, at {ANCHOR_BUDGET} steps; a maximum of the seeds' mean curve is at "
-                      "most the mean of the seeds' maxima given here." if ANCHOR_BUDGET in envs.values() else ""),
+                      "most the mean of the seeds' maxima given here." if anchored else ""),
                    envs, labels, cell(highest), TD3_PAPER_MAX, footnote, "TD3 paper", ANCHOR_BUDGET)
     if any(not math.isnan(wall_minutes(r)) for here in cells.values() for r in here):
         lines += table(f"Training wall time (minutes){at}",
